@@ -1,4 +1,4 @@
-"""The nr3d wire protocol, version 1 (docs/protocol.md): frames in, action chunks out, errors.
+"""The nr3d wire protocol, version 1 (docs/protocol.md): frames in, action chunks out, errors, joint states.
 
 One message is::
 
@@ -27,7 +27,8 @@ VERSION = 1
 KIND_FRAME = 1
 KIND_ACTIONS = 2
 KIND_ERROR = 3
-_KIND_NAMES = {KIND_FRAME: "frame", KIND_ACTIONS: "actions", KIND_ERROR: "error"}
+KIND_JOINTS = 4
+_KIND_NAMES = {KIND_FRAME: "frame", KIND_ACTIONS: "actions", KIND_ERROR: "error", KIND_JOINTS: "joints"}
 _PREFIX = struct.Struct("<4sBBHI")  # magic, version, kind, reserved, header_len
 IMAGE_ENCODINGS = ("jpeg", "png", "rgb8")
 MAX_HEADER_BYTES = 1 << 20
@@ -299,6 +300,70 @@ def decode_error(buf: bytes | bytearray | memoryview) -> ErrorMessage:
     return _error_from_header(h)
 
 
+# --- joints (arm state from the bridge, joint targets to it) ---------------------------------------------
+
+
+@dataclass
+class JointsMessage:
+    """Joint positions (rad, gripper in its own units), optional velocities and efforts, and a status word.
+
+    Sent by the bridge on ``nr3d/<robot>/state`` (measured) and by the executor on ``nr3d/<robot>/target``.
+    """
+
+    robot_id: str
+    stamp_ns: int
+    names: tuple[str, ...]
+    positions: np.ndarray
+    velocities: np.ndarray | None = None
+    efforts: np.ndarray | None = None
+    status: str = "ok"
+    seq: int = 0
+
+
+def encode_joints(msg: JointsMessage) -> bytes:
+    n = len(msg.names)
+    header: dict[str, Any] = {
+        "type": "joints",
+        "robot_id": msg.robot_id,
+        "stamp_ns": int(msg.stamp_ns),
+        "seq": int(msg.seq),
+        "names": list(msg.names),
+        "positions": _floats_list(msg.positions, "positions"),
+        "status": msg.status,
+    }
+    if len(header["positions"]) != n:
+        raise ProtocolError(f"joints: {n} names but {len(header['positions'])} positions")
+    for key in ("velocities", "efforts"):
+        v = getattr(msg, key)
+        if v is not None:
+            header[key] = _floats_list(v, key)
+            if len(header[key]) != n:
+                raise ProtocolError(f"joints: {n} names but {len(header[key])} {key}")
+    return _pack(KIND_JOINTS, header, [])
+
+
+def decode_joints(buf: bytes | bytearray | memoryview) -> JointsMessage:
+    kind, h, _ = _unpack(buf)
+    _kind_check(kind, KIND_JOINTS)
+    names = h.get("names")
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names) or not names:
+        raise ProtocolError("joints 'names' must be a non-empty list of strings")
+    n = len(names)
+    pos = _finite_floats(h.get("positions"), "positions", n)
+    vel = _finite_floats(h["velocities"], "velocities", n) if h.get("velocities") is not None else None
+    eff = _finite_floats(h["efforts"], "efforts", n) if h.get("efforts") is not None else None
+    return JointsMessage(
+        robot_id=str(h.get("robot_id", "")),
+        stamp_ns=_int(h, "stamp_ns", "joints"),
+        names=tuple(names),
+        positions=pos,
+        velocities=vel,
+        efforts=eff,
+        status=str(h.get("status", "ok")),
+        seq=_int(h, "seq", "joints") if "seq" in h else 0,
+    )
+
+
 def message_kind(buf: bytes | bytearray | memoryview) -> str:
     """'frame', 'actions' or 'error' (validates the prefix only)."""
     mv = memoryview(buf)
@@ -320,13 +385,16 @@ __all__ = [
     "EncodedImage",
     "ErrorMessage",
     "FrameMessage",
+    "JointsMessage",
     "age_ms",
     "decode_actions",
     "decode_error",
     "decode_frame",
+    "decode_joints",
     "encode_actions",
     "encode_error",
     "encode_frame",
+    "encode_joints",
     "message_kind",
     "now_ns",
 ]
