@@ -1,0 +1,22 @@
+# GPU serving image: onnxruntime-gpu (CUDA + cuDNN from the base image), no torch.
+# Build:  docker build -f docker/serve-gpu.Dockerfile -t nr3d-serve:gpu .
+# Run:    docker run --gpus all -e NR3D_PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider -p 8000:8000 nr3d-serve:gpu
+FROM nvidia/cuda:12.6.3-cudnn-runtime-ubuntu24.04
+RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-venv \
+    && rm -rf /var/lib/apt/lists/* && python3 -m venv /opt/nr3d
+ENV PATH=/opt/nr3d/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY nr3d_serve ./nr3d_serve
+COPY export ./export
+COPY clients ./clients
+# The CPU and GPU wheels both provide the `onnxruntime` module: install the package, then swap the runtime.
+RUN pip install --no-cache-dir . && pip uninstall -y onnxruntime && pip install --no-cache-dir onnxruntime-gpu \
+    && rm -rf /src
+WORKDIR /
+RUN useradd --create-home --uid 1001 nr3d
+USER nr3d
+ENV NR3D_PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider \
+    NR3D_ZENOH_LISTEN=tcp/0.0.0.0:7447
+EXPOSE 8000 7447
+CMD ["uvicorn", "nr3d_serve.app:app", "--host", "0.0.0.0", "--port", "8000"]
