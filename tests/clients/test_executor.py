@@ -1,0 +1,276 @@
+"""The chunk executor: time alignment, merging, ensembling, staleness, holding, request threshold.
+
+The logic tests drive ``step`` with a controlled wall clock and a deterministic local policy that implements
+the ``Policy`` interface (its action step i of call n is ``[n, i]``, so every executed action says which
+chunk and which step it came from). The last tests run the real-time ticker.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+
+import numpy as np
+import pytest
+from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
+
+from nr3d_serve.errors import ConfigError, InputError, TransportError
+from nr3d_serve.spec import ActionChunk, CameraSpec, Observation, PolicySpec
+
+PERIOD = round(1e9 / 30)
+T0 = 1_700_000_000_000_000_000
+
+
+def make_spec(chunk: int = 10, fps: float = 30.0) -> PolicySpec:
+    return PolicySpec(
+        cameras=(CameraSpec("front", 8, 8),),
+        state_names=("a", "b"),
+        action_names=("a", "b"),
+        action_kinds=("continuous", "continuous"),
+        chunk_size=chunk,
+        fps=fps,
+    )
+
+
+class TaggedPolicy:
+    """Call n returns actions[i] = (n, i); optionally sleeps to model inference time."""
+
+    def __init__(self, spec: PolicySpec, delay_s: float = 0.0) -> None:
+        self.spec = spec
+        self.delay_s = delay_s
+        self.calls = 0
+        self.frames: list[int] = []
+
+    def infer(self, obs: Observation) -> ActionChunk:
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        n = self.calls
+        self.calls += 1
+        self.frames.append(obs.stamp_ns)
+        a = np.stack(
+            [np.full(self.spec.chunk_size, n, np.float32), np.arange(self.spec.chunk_size, dtype=np.float32)],
+            1,
+        )
+        return ActionChunk(actions=a, names=self.spec.action_names, seq=obs.seq, frame_stamp_ns=obs.stamp_ns)
+
+    def reset(self) -> None:
+        self.calls = 0
+
+
+class Clock:
+    def __init__(self, t: int = T0) -> None:
+        self.t = t
+
+    def __call__(self) -> int:
+        return self.t
+
+
+def make_executor(policy, clock, sent, **cfg):
+    def observe() -> Observation:
+        return Observation(
+            images={"front": np.zeros((8, 8, 3), np.uint8)}, state=np.zeros(2), stamp_ns=clock()
+        )
+
+    return ChunkExecutor(
+        policy, observe, sent.append, ExecutorConfig(**cfg), clock_ns=clock, keep_records=1000
+    )
+
+
+def tick(ex: ChunkExecutor, clock: Clock, n: int = 1):
+    recs = []
+    for _ in range(n):
+        recs.append(ex.step(now_ns=clock()))
+        assert ex.wait_request(5.0)
+        clock.t += PERIOD
+    return recs
+
+
+def test_chunk_steps_align_to_the_frame_capture_time():
+    clock, sent = Clock(), []
+    ex = make_executor(TaggedPolicy(make_spec()), clock, sent, merge="latest")
+    first = tick(ex, clock)[0]
+    assert first.action is None  # nothing to run yet: the first tick holds and asks
+    # the chunk was computed from a frame taken at tick 0, so tick k runs step k
+    recs = tick(ex, clock, 4)
+    assert [r.action.tolist() for r in recs] == [[0, 1], [0, 2], [0, 3], [0, 4]]
+
+
+def test_late_chunk_skips_the_steps_that_are_already_past():
+    clock, sent = Clock(), []
+    spec = make_spec()
+    ex = make_executor(TaggedPolicy(spec), clock, sent, merge="latest")
+    chunk = TaggedPolicy(spec).infer(
+        Observation(images={}, state=np.zeros(2), stamp_ns=T0 - 3 * PERIOD)  # captured 3 ticks ago
+    )
+    ex.add_chunk(chunk, T0 - 3 * PERIOD, now_ns=T0)
+    rec = ex.step(now_ns=T0)
+    assert rec.action.tolist() == [0, 3]
+    assert rec.frame_age_ms == pytest.approx(3 * PERIOD / 1e6)
+
+
+@pytest.mark.parametrize(
+    ("merge", "expected"),
+    [
+        ("latest", [1, 0]),  # the newest chunk's step for that instant
+        ("weighted", [0.3 * 0 + 0.7 * 1, 0.3 * 5 + 0.7 * 0]),
+        (
+            "ensemble",  # ACT: w_i = exp(-0.01 i), i = 0 the oldest
+            [np.exp(-0.01) / (1 + np.exp(-0.01)), 5 / (1 + np.exp(-0.01))],
+        ),
+    ],
+)
+def test_overlapping_chunks_merge(merge, expected):
+    clock, sent = Clock(), []
+    spec = make_spec()
+    ex = make_executor(TaggedPolicy(spec), clock, sent, merge=merge, request_threshold=0.0)
+    p = TaggedPolicy(spec)
+    old = p.infer(Observation(images={}, state=np.zeros(2), stamp_ns=T0))
+    new = p.infer(Observation(images={}, state=np.zeros(2), stamp_ns=T0 + 5 * PERIOD))
+    ex.add_chunk(old, T0, now_ns=T0)
+    ex.add_chunk(new, T0 + 5 * PERIOD, now_ns=T0 + 5 * PERIOD)
+    recs = [ex.step(now_ns=T0 + k * PERIOD) for k in range(6)]
+    assert recs[4].action.tolist() == [0, 4]  # before the new frame only the old chunk covers the tick
+    assert recs[5].n_predictions == 2
+    np.testing.assert_allclose(recs[5].action, expected, rtol=1e-6)
+
+
+def test_never_executes_a_chunk_from_a_frame_older_than_max_age_and_holds():
+    clock, sent, holds = Clock(), [], []
+    spec = make_spec(chunk=30)
+    lag = {"ns": 400_000_000}
+
+    def observe() -> Observation:  # a camera whose frames are `lag` old when read
+        return Observation(images={}, state=np.zeros(2), stamp_ns=clock() - lag["ns"])
+
+    ex = ChunkExecutor(
+        TaggedPolicy(spec),
+        observe,
+        sent.append,
+        ExecutorConfig(max_frame_age_s=0.3, merge="latest"),
+        hold=lambda: holds.append(1),
+        clock_ns=clock,
+    )
+    recs = tick(ex, clock, 10)
+    assert all(r.action is None for r in recs) and sent == []  # 400 ms old frames: nothing runs
+    assert len(holds) == 10 and ex.stats.chunks_stale >= 9
+    lag["ns"] = 200_000_000
+    recs = tick(ex, clock, 10)
+    executed = [r for r in recs if r.action is not None]
+    assert len(executed) >= 9 and len(sent) == len(executed)
+    assert max(r.frame_age_ms for r in executed) <= 300.0
+    # each chunk arrives during the tick that asked and runs from the next one, 200 + 33 ms after its frame:
+    # the step executed is the one meant for that instant, step 7
+    assert {float(r.action[1]) for r in executed} == {7.0}
+
+
+def test_requests_next_chunk_at_the_threshold_while_the_current_one_runs():
+    clock, sent = Clock(), []
+    policy = TaggedPolicy(make_spec(chunk=10))
+    ex = make_executor(policy, clock, sent, merge="latest", request_threshold=0.5)
+    recs = tick(ex, clock, 12)
+    # tick 0 asks; chunk 0 covers ticks 1..9; after tick 4 five ticks remain (<= 0.5 * 10) -> second request
+    assert policy.frames[1] == T0 + 4 * PERIOD
+    assert recs[5].n_predictions == 2  # chunk 1 overlaps chunk 0 from tick 5 on
+    assert ex.stats.idle_ticks == 0
+    assert all(r.action is not None for r in recs[1:])
+
+
+def test_camera_that_stops_delivering_stops_the_requests_and_holds():
+    clock, sent = Clock(), []
+    spec = make_spec(chunk=10)
+    policy = TaggedPolicy(spec)
+    alive = {"camera": True}
+
+    def observe() -> Observation:
+        if not alive["camera"]:
+            raise TransportError("camera 'front' delivered no frame within 1.0 s")
+        return Observation(images={}, state=np.zeros(2), stamp_ns=clock())
+
+    ex = ChunkExecutor(
+        policy, observe, sent.append, ExecutorConfig(merge="latest", request_retry_s=0.2), clock_ns=clock
+    )
+    tick(ex, clock, 3)
+    alive["camera"] = False
+    recs = tick(ex, clock, 30)
+    calls = policy.calls
+    assert all(r.action is None for r in recs[-15:])  # the plan ran out: holding, nothing sent
+    assert ex.stats.request_errors >= 2 and "camera 'front'" in ex.stats.last_error
+    assert policy.calls == calls  # no inference without a frame
+    n_sent = len(sent)
+    alive["camera"] = True
+    tick(ex, clock, 10)
+    assert len(sent) > n_sent  # resumes once frames come again
+
+
+def test_bad_chunks_are_refused():
+    clock, sent = Clock(), []
+    ex = make_executor(TaggedPolicy(make_spec()), clock, sent)
+    bad = ActionChunk(actions=np.full((10, 2), np.nan, np.float32), names=("a", "b"))
+    with pytest.raises(Exception, match="refusing"):
+        ex.add_chunk(bad, T0, now_ns=T0)
+    wrong = ActionChunk(actions=np.zeros((10, 3), np.float32), names=("a", "b", "c"))
+    with pytest.raises(Exception, match=r"\(chunk, 2\)"):
+        ex.add_chunk(wrong, T0, now_ns=T0)
+    assert ex.step(now_ns=T0).action is None and sent == []
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"control_hz": 0},
+        {"control_hz": float("nan")},
+        {"request_threshold": 1.5},
+        {"merge": "average"},
+        {"blend_old": 1.0},
+        {"max_frame_age_s": -1},
+        {"ensemble_m": float("inf")},
+    ],
+)
+def test_invalid_config_is_refused_quoting_the_value(kwargs):
+    (name, value), *_ = kwargs.items()
+    with pytest.raises(ConfigError, match=name) as e:
+        ExecutorConfig(**kwargs)
+    assert repr(value) in str(e.value)
+
+
+def test_realtime_ticker_runs_chunks_without_idle_ticks_and_fresh_frames():
+    """30 Hz for 1.5 s with 60 ms inference in the worker thread: the ticker never waits for inference."""
+    spec = make_spec(chunk=15)
+    policy = TaggedPolicy(spec, delay_s=0.06)
+    sent: list[np.ndarray] = []
+
+    def observe() -> Observation:
+        return Observation(images={}, state=np.zeros(2), stamp_ns=time.time_ns())
+
+    ex = ChunkExecutor(policy, observe, sent.append, ExecutorConfig(merge="latest", max_frame_age_s=0.6))
+    stats = ex.run(duration_s=1.5)
+    assert 40 <= stats.ticks + stats.missed_ticks <= 46
+    assert policy.calls >= 4  # several chunks, requested while the previous ran
+    first = next(i for i, r in enumerate(ex.records) if r.action is not None)
+    assert all(r.action is not None for r in ex.records[first:])
+    assert stats.idle_ticks == 0
+    assert max(r.frame_age_ms for r in ex.records[first:]) <= 600.0
+    # chunk steps advance with time: the step index executed grows by one per tick within one chunk
+    steps = [(r.action[0], r.action[1]) for r in ex.records[first:]]
+    for (c0, s0), (c1, s1) in itertools.pairwise(steps):
+        assert c1 > c0 or s1 >= s0
+
+
+def test_failing_policy_is_reported_and_the_arm_holds():
+    class Refusing(TaggedPolicy):
+        def infer(self, obs):
+            raise InputError("wrong state length 3, expected 2")
+
+    sent: list[np.ndarray] = []
+    ex = ChunkExecutor(
+        Refusing(make_spec()),
+        lambda: Observation(images={}, state=np.zeros(2), stamp_ns=time.time_ns()),
+        sent.append,
+        ExecutorConfig(request_retry_s=0.05),
+    )
+    t = threading.Thread(target=ex.run, args=(0.4,))
+    t.start()
+    t.join(5)
+    assert sent == [] and ex.stats.executed_ticks == 0
+    assert ex.stats.request_errors >= 2 and "wrong state length" in ex.stats.last_error
