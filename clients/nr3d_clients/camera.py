@@ -1,0 +1,581 @@
+"""Frame sources, the observation they make, and ``nr3d-camera``: a robot's cameras talking to the service.
+
+A :class:`FrameSource` is one camera: ``read() -> (rgb uint8 (H, W, 3), capture_stamp_ns)``, its 3×3 pinhole
+``intrinsics`` (pixels at the delivered size) and ``close()``. Sources are found in one explicit registry,
+:data:`SOURCES`: an OpenCV device (index or ``/dev/videoN``), a video file, a network stream (rtsp/http via
+OpenCV) and the simulator's cameras (:class:`RenderSource`). A camera that stops delivering (read fails, the
+stream stalls, the file ends) raises :class:`TransportError` from ``read`` naming it, within ``timeout_s``.
+
+``nr3d-camera`` reads the cameras and the arm's measured state (``nr3d/<robot>/state`` from the bridge), sends
+frames to the service (``--mode query``: the ``nr3d/<robot>/act`` queryable; ``--mode stream``: publish on
+``nr3d/<robot>/frame``, chunks on ``nr3d/<robot>/actions``), runs the chunk executor and publishes the joint
+targets on ``nr3d/<robot>/target``, where the bridge picks them up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nr3d_serve import protocol
+from nr3d_serve.errors import ConfigError, Nr3dError, TransportError
+from nr3d_serve.spec import Observation, PolicySpec, intrinsics_from_fov, scale_intrinsics
+
+log = logging.getLogger(__name__)
+
+STREAM_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://", "udp://", "tcp://", "rtmp://")
+
+
+class FrameSource:
+    """One camera. Subclasses implement :meth:`read`; ``intrinsics`` is 3×3 float32 at the delivered size."""
+
+    name: str = "camera"
+
+    def read(self) -> tuple[np.ndarray, int]:
+        """The newest frame not yet returned: (RGB uint8 (H, W, 3), capture time in wall-clock ns)."""
+        raise NotImplementedError
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _resolve_intrinsics(
+    name: str, height: int, width: int, intrinsics: np.ndarray | None, fov_deg: float | None
+) -> np.ndarray:
+    if intrinsics is not None:
+        k = np.asarray(intrinsics, dtype=np.float32)
+        if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+            raise ConfigError(
+                f"camera {name!r}: intrinsics must be a finite 3x3 matrix with positive focal lengths, got {k.tolist()}"
+            )
+        return k
+    if fov_deg is None:
+        raise ConfigError(
+            f"camera {name!r}: intrinsics unknown; give a 3x3 matrix or a vertical field of view (--fov degrees)"
+        )
+    return intrinsics_from_fov(height, width, fov_deg)
+
+
+class CaptureSource(FrameSource):
+    """A ``cv2.VideoCapture`` (device, file or stream) read by a grabber thread: the newest frame wins.
+
+    Grabbing continuously keeps the driver's and the stream's buffers empty, so ``read`` returns a frame taken
+    moments ago rather than one queued seconds ago. Files are played at their frame rate (a camera stand-in);
+    at the end they loop when ``loop`` is set, else the source reports that it stopped.
+    """
+
+    def __init__(
+        self,
+        target: int | str,
+        name: str = "camera",
+        *,
+        kind: str = "device",
+        intrinsics: np.ndarray | None = None,
+        fov_deg: float | None = None,
+        timeout_s: float = 1.0,
+        size: tuple[int, int] | None = None,  # (width, height) asked of a device
+        loop: bool = False,
+    ) -> None:
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ConfigError(f"camera {name!r}: timeout_s must be > 0, got {timeout_s!r}")
+        self.name, self.kind, self.target = name, kind, target
+        self.timeout_s, self.loop = timeout_s, loop
+        self._cap = cv2.VideoCapture(target)
+        if not self._cap.isOpened():
+            raise TransportError(f"camera {name!r}: cannot open {kind} {target!r} with OpenCV")
+        if size is not None:
+            self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
+            self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
+        fps = self._cap.get(cv2.CAP_PROP_FPS)
+        self._period_s = 1.0 / fps if kind == "video" and 0 < fps < 1000 else 0.0
+        ok, bgr = self._cap.read()
+        if not ok or bgr is None:
+            self._cap.release()
+            raise TransportError(f"camera {name!r}: {kind} {target!r} opened but delivered no frame")
+        self._cond = threading.Condition()
+        self._frame: tuple[np.ndarray, int] | None = (cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), time.time_ns())
+        self._served = -1
+        self._count = 0
+        self._ended: str | None = None
+        h, w = bgr.shape[:2]
+        self._k = _resolve_intrinsics(name, h, w, intrinsics, fov_deg)
+        self._closed = False
+        self._thread = threading.Thread(target=self._grab, name=f"nr3d-camera-{name}", daemon=True)
+        self._thread.start()
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self._k
+
+    def _grab(self) -> None:
+        next_t = time.monotonic() + self._period_s
+        while not self._closed:
+            ok, bgr = self._cap.read()
+            if not ok or bgr is None:
+                if self.kind == "video" and self.loop and self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0):
+                    continue
+                with self._cond:
+                    self._ended = "reached the end of the file" if self.kind == "video" else "read failed"
+                    self._cond.notify_all()
+                return
+            if self._period_s:  # play files at their own rate, like a camera would deliver them
+                time.sleep(max(0.0, next_t - time.monotonic()))
+                next_t = max(next_t + self._period_s, time.monotonic() - self._period_s)
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            with self._cond:
+                self._frame = (rgb, time.time_ns())
+                self._count += 1
+                self._cond.notify_all()
+
+    def read(self) -> tuple[np.ndarray, int]:
+        deadline = time.monotonic() + self.timeout_s
+        with self._cond:
+            while self._served == self._count:
+                if self._ended is not None:
+                    raise TransportError(
+                        f"camera {self.name!r} ({self.kind} {self.target!r}) stopped delivering: {self._ended}"
+                    )
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed:
+                    raise TransportError(
+                        f"camera {self.name!r} ({self.kind} {self.target!r}) delivered no new frame within"
+                        f" {self.timeout_s} s"
+                    )
+                self._cond.wait(left)
+            self._served = self._count
+            assert self._frame is not None
+            return self._frame
+
+    def close(self) -> None:
+        self._closed = True
+        self._thread.join(2.0)
+        self._cap.release()
+
+
+class RenderSource(FrameSource):
+    """A camera whose frames come from a render callable (the simulator): every read renders now."""
+
+    def __init__(self, name: str, render: Callable[[], np.ndarray], intrinsics: np.ndarray) -> None:
+        self.name = name
+        self._render = render
+        self._k = np.asarray(intrinsics, dtype=np.float32)
+        self.failed: str | None = None  # set by a test or a fault model: the camera stops delivering
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self._k
+
+    def read(self) -> tuple[np.ndarray, int]:
+        if self.failed is not None:
+            raise TransportError(f"camera {self.name!r} stopped delivering: {self.failed}")
+        stamp = time.time_ns()  # the render shows the sim state at this instant
+        rgb = self._render()
+        return np.ascontiguousarray(rgb, dtype=np.uint8), stamp
+
+
+def _open_device(target: str, name: str, **kw: Any) -> FrameSource:
+    return CaptureSource(int(target) if target.isdigit() else target, name, kind="device", **kw)
+
+
+def _open_video(target: str, name: str, **kw: Any) -> FrameSource:
+    if not Path(target).is_file():
+        raise ConfigError(f"camera {name!r}: video file {target!r} does not exist")
+    return CaptureSource(target, name, kind="video", **kw)
+
+
+def _open_stream(target: str, name: str, **kw: Any) -> FrameSource:
+    kw.pop("loop", None)
+    return CaptureSource(target, name, kind="stream", **kw)
+
+
+#: kind -> opener(target, name, **options). The simulator's cameras are built by ``nr3d_clients.robot``.
+SOURCES: dict[str, Callable[..., FrameSource]] = {
+    "device": _open_device,
+    "video": _open_video,
+    "stream": _open_stream,
+}
+
+
+def source_kind(target: str) -> str:
+    """Which registry entry a ``--source`` value names: a digit or /dev path, a URL, or a file."""
+    if target.isdigit() or target.startswith("/dev/video"):
+        return "device"
+    if target.lower().startswith(STREAM_SCHEMES):
+        return "stream"
+    return "video"
+
+
+def open_source(target: str, name: str = "camera", **options: Any) -> FrameSource:
+    """Open ``target`` (``0``, ``/dev/video2``, ``clip.mp4``, ``rtsp://host/stream``) as a frame source."""
+    kind = options.pop("kind", None) or source_kind(target)
+    if kind not in SOURCES:
+        raise ConfigError(f"camera {name!r}: unknown source kind {kind!r}; expected one of {sorted(SOURCES)}")
+    return SOURCES[kind](target, name, **options)
+
+
+# --- observations ---------------------------------------------------------------------------------------------
+
+
+class ObservationBuilder:
+    """Reads every camera of ``spec`` (in order) and the state, and makes one :class:`Observation`.
+
+    Images are resized to the policy's input size on the robot (less to send) and the intrinsics scaled with
+    them. The observation's ``stamp_ns`` is the OLDEST capture stamp of its images, so an age computed from it
+    is never optimistic.
+    """
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        sources: Sequence[FrameSource],
+        get_state: Callable[[], np.ndarray],
+        resize: bool = True,
+    ) -> None:
+        if len(sources) != len(spec.cameras):
+            raise ConfigError(
+                f"the policy reads {len(spec.cameras)} cameras {list(spec.camera_names)}, got {len(sources)} sources"
+            )
+        self.spec, self.sources, self.get_state, self.resize = spec, list(sources), get_state, resize
+        self._seq = 0
+
+    def __call__(self) -> Observation:
+        images: dict[str, np.ndarray] = {}
+        intr: dict[str, np.ndarray] = {}
+        stamps = []
+        for cam, src in zip(self.spec.cameras, self.sources, strict=True):
+            rgb, stamp = src.read()
+            k = src.intrinsics
+            h, w = rgb.shape[:2]
+            if self.resize and (h, w) != (cam.height, cam.width):
+                rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+                k = scale_intrinsics(k, cam.width / w, cam.height / h)
+            images[cam.name] = rgb
+            intr[cam.name] = k
+            stamps.append(stamp)
+        state = np.asarray(self.get_state(), dtype=np.float32)
+        self._seq += 1
+        return Observation(images=images, state=state, intrinsics=intr, seq=self._seq, stamp_ns=min(stamps))
+
+
+def encode_observation(obs: Observation, robot_id: str, jpeg_quality: int = 90) -> bytes:
+    """A protocol frame message: JPEG per camera, state, intrinsics, the capture stamp and sequence number."""
+    ims = []
+    for name, rgb in obs.images.items():
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+        )
+        if not ok:
+            raise TransportError(f"camera {name!r}: JPEG encoding failed for an image of shape {rgb.shape}")
+        ims.append(protocol.EncodedImage(name, "jpeg", buf.tobytes(), rgb.shape[0], rgb.shape[1]))
+    msg = protocol.FrameMessage(robot_id, obs.seq, obs.stamp_ns, ims, obs.state, obs.intrinsics)
+    return protocol.encode_frame(msg)
+
+
+# --- Zenoh plumbing on the robot side ---------------------------------------------------------------------------
+
+
+class StateListener:
+    """The newest measured joint state from ``nr3d/<robot>/state`` (the bridge); stale state is refused."""
+
+    def __init__(self, session: Any, robot_id: str, max_age_s: float = 0.5) -> None:
+        self.robot_id, self.max_age_s = robot_id, max_age_s
+        self._latest: protocol.JointsMessage | None = None
+        self._rx_ns = 0
+        self.errors = 0
+        self._sub = session.declare_subscriber(f"nr3d/{robot_id}/state", self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            self._latest = protocol.decode_joints(sample.payload.to_bytes())
+            self._rx_ns = time.monotonic_ns()
+        except Nr3dError as e:
+            self.errors += 1
+            log.warning("state: ignored a malformed joints message: %s", e)
+
+    def positions(self) -> np.ndarray:
+        msg = self._latest
+        if msg is None:
+            raise TransportError(
+                f"no arm state received on nr3d/{self.robot_id}/state (is nr3d-bridge running?)"
+            )
+        age = (time.monotonic_ns() - self._rx_ns) / 1e9
+        if age > self.max_age_s:
+            raise TransportError(
+                f"arm state on nr3d/{self.robot_id}/state is {age:.2f} s old (max {self.max_age_s})"
+            )
+        if msg.status not in ("ok", "hold"):
+            raise TransportError(f"the bridge reports status {msg.status!r}; not asking for actions")
+        return msg.positions
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class TargetPublisher:
+    """Publishes joint targets on ``nr3d/<robot>/target`` as joints messages (express, real-time priority)."""
+
+    def __init__(self, session: Any, robot_id: str, names: Sequence[str]) -> None:
+        import zenoh
+
+        self.robot_id, self.names = robot_id, tuple(names)
+        self._seq = 0
+        self._pub = session.declare_publisher(
+            f"nr3d/{robot_id}/target",
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+
+    def __call__(self, q: np.ndarray) -> None:
+        self._seq += 1
+        msg = protocol.JointsMessage(
+            self.robot_id, protocol.now_ns(), self.names, np.asarray(q), seq=self._seq
+        )
+        self._pub.put(protocol.encode_joints(msg))
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class StreamPolicy:
+    """The ``Policy`` interface over the streaming keys: publish a frame, wait for the chunk with its seq.
+
+    The service keeps only the newest frame per robot, so a frame can be superseded; ``infer`` then times out
+    and the executor treats that as no chunk (it holds), exactly as for a lost query.
+    """
+
+    def __init__(self, session: Any, robot_id: str, spec: PolicySpec, timeout_s: float = 1.0) -> None:
+        import zenoh
+
+        self.spec, self.robot_id, self.timeout_s = spec, robot_id, timeout_s
+        self._cond = threading.Condition()
+        self._replies: dict[int, protocol.ActionChunk | protocol.ErrorMessage] = {}
+        self._pub = session.declare_publisher(
+            f"nr3d/{robot_id}/frame",
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            express=True,
+        )
+        self._sub = session.declare_subscriber(f"nr3d/{robot_id}/actions", self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        buf = sample.payload.to_bytes()
+        try:
+            if protocol.message_kind(buf) == "error":
+                err = protocol.decode_error(buf)
+                if err.seq is None:
+                    return
+                reply: Any = err
+                seq = err.seq
+            else:
+                reply, _ = protocol.decode_actions(buf)
+                seq = reply.seq
+        except Nr3dError as e:
+            log.warning("actions: ignored a malformed message: %s", e)
+            return
+        with self._cond:
+            self._replies[seq] = reply
+            while len(self._replies) > 16:
+                self._replies.pop(next(iter(self._replies)))
+            self._cond.notify_all()
+
+    def infer(self, obs: Observation) -> protocol.ActionChunk:
+        self._pub.put(encode_observation(obs, self.robot_id))
+        deadline = time.monotonic() + self.timeout_s
+        with self._cond:
+            while obs.seq not in self._replies:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TransportError(
+                        f"no chunk for frame {obs.seq} on nr3d/{self.robot_id}/actions within {self.timeout_s} s"
+                    )
+                self._cond.wait(left)
+            reply = self._replies.pop(obs.seq)
+        if isinstance(reply, protocol.ErrorMessage):
+            raise TransportError(f"the service refused frame {obs.seq} ({reply.code}): {reply.message}")
+        return reply
+
+    def reset(self) -> None:
+        with self._cond:
+            self._replies.clear()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
+
+
+# --- nr3d-camera ------------------------------------------------------------------------------------------------
+
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="nr3d-camera",
+        description="Send camera frames and arm state to the nr3d service over Zenoh, run the returned action"
+        " chunks at the control rate and publish joint targets for nr3d-bridge.",
+    )
+    p.add_argument(
+        "--source",
+        action="append",
+        required=True,
+        metavar="SRC",
+        help="a camera, once per policy camera in the policy's order: a device index (0), /dev/videoN,"
+        " a video file, or a stream URL (rtsp://..., http://...)",
+    )
+    p.add_argument(
+        "--robot-id", required=True, help="the robot's name in the key expressions nr3d/<robot>/..."
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        default=os.environ.get("NR3D_ZENOH_CONNECT", ""),
+        help="comma-separated endpoints, e.g. tcp/192.0.2.10:7447 (env NR3D_ZENOH_CONNECT)",
+    )
+    p.add_argument("--zenoh-mode", default="client", choices=("client", "peer"))
+    p.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 config file (TLS, authentication)")
+    p.add_argument("--fov", type=float, default=None, help="vertical field of view (deg) for intrinsics")
+    p.add_argument(
+        "--intrinsics",
+        default=None,
+        help="a JSON file: {camera: 3x3} in pixels at the source's resolution (overrides --fov)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("query", "stream"),
+        default="query",
+        help="query: the nr3d/<robot>/act queryable; stream: publish frames, receive chunks",
+    )
+    p.add_argument("--hz", type=float, default=30.0, help="control rate (Hz)")
+    p.add_argument("--merge", choices=("latest", "weighted", "ensemble"), default="weighted")
+    p.add_argument(
+        "--threshold", type=float, default=0.5, help="ask for a chunk when remaining <= this x chunk"
+    )
+    p.add_argument("--max-age", type=float, default=1.0, help="never execute actions from older frames (s)")
+    p.add_argument("--timeout", type=float, default=1.0, help="query and camera timeout (s)")
+    p.add_argument("--loop", action="store_true", help="loop video files")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument(
+        "--spec-timeout", type=float, default=10.0, help="wait this long for the service's policy spec"
+    )
+    return p.parse_args(argv)
+
+
+def _load_intrinsics(path: str | None) -> dict[str, np.ndarray]:
+    if path is None:
+        return {}
+    try:
+        d = json.loads(Path(path).read_text())
+        return {str(k): np.asarray(v, dtype=np.float32).reshape(3, 3) for k, v in d.items()}
+    except (OSError, ValueError, TypeError, AttributeError) as e:
+        raise ConfigError(f"--intrinsics {path!r}: expected a JSON object camera -> 3x3 numbers ({e})") from e
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nr3d-camera``: returns 0 after ``--duration``/Ctrl-C, 2 on a configuration or connection error."""
+    from nr3d_serve.remote import ZenohPolicy
+
+    from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
+    from nr3d_serve.zenoh_config import build_zenoh_config, open_session
+
+    args = _parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sources: list[FrameSource] = []
+    session = None
+    try:
+        conf = build_zenoh_config(
+            args.zenoh_mode, connect=args.zenoh_connect or None, config_file=args.zenoh_config
+        )
+        session = open_session(conf)
+        remote = ZenohPolicy(session, args.robot_id, timeout_s=args.timeout)
+        spec = remote.spec
+        given = _load_intrinsics(args.intrinsics)
+        for cam, src in zip(spec.cameras, args.source, strict=False):
+            sources.append(
+                open_source(
+                    src,
+                    cam.name,
+                    intrinsics=given.get(cam.name),
+                    fov_deg=args.fov,
+                    timeout_s=args.timeout,
+                    loop=args.loop,
+                )
+            )
+        if len(sources) != len(spec.cameras):
+            raise ConfigError(
+                f"the policy reads cameras {list(spec.camera_names)}; give one --source for each"
+            )
+        policy = remote if args.mode == "query" else StreamPolicy(session, args.robot_id, spec, args.timeout)
+        state = StateListener(session, args.robot_id)
+        observe = ObservationBuilder(spec, sources, state.positions)
+        targets = TargetPublisher(session, args.robot_id, spec.action_names)
+        ex = ChunkExecutor(
+            policy,
+            observe,
+            targets,
+            ExecutorConfig(
+                control_hz=args.hz,
+                merge=args.merge,
+                request_threshold=args.threshold,
+                max_frame_age_s=args.max_age,
+            ),
+        )
+        log.info(
+            "nr3d-camera: robot %r, %d cameras, policy %r, mode %s",
+            args.robot_id,
+            len(sources),
+            spec.model_id,
+            args.mode,
+        )
+        try:
+            stats = ex.run(duration_s=args.duration)
+        except KeyboardInterrupt:
+            stats = ex.stop()
+        print(json.dumps(stats.summary()))
+        return 0
+    except Nr3dError as e:
+        print(f"nr3d-camera: {e}", file=sys.stderr)
+        return 2
+    finally:
+        for s in sources:
+            s.close()
+        if session is not None:
+            session.close()
+
+
+__all__ = [
+    "SOURCES",
+    "CaptureSource",
+    "FrameSource",
+    "ObservationBuilder",
+    "RenderSource",
+    "StateListener",
+    "StreamPolicy",
+    "TargetPublisher",
+    "encode_observation",
+    "main",
+    "open_source",
+    "source_kind",
+]
+
+if __name__ == "__main__":
+    raise SystemExit(main())
