@@ -1,0 +1,820 @@
+"""LeRobotDataset v3.0 on disk: a writer (used by the torch-free simulator recorder) and a reader (the trainer's).
+
+Layout (one chunk/file index per stream here; the reader accepts many files per stream):
+
+    meta/info.json                          codebase_version "v3.0", fps, features, totals, path templates
+    meta/stats.json                         per-feature min / max / mean / std / count
+    meta/tasks.parquet                      task_index, task
+    meta/episodes/chunk-000/file-000.parquet  one row per episode: length, dataset_from_index/_to_index,
+                                            data/ and videos/<key>/ chunk+file indices, from/to timestamps, tasks
+    data/chunk-000/file-000.parquet         one row per frame, many episodes per file
+    videos/observation.images.<cam>/chunk-000/file-000.mp4   episodes concatenated in order
+    depth/observation.images.<cam>/chunk-000/file-000.npy    nr3d extension: float16 metres, (frames, H, W)
+
+Camera intrinsics (3x3, pixels, at the stored resolution) live in
+``info["features"]["observation.images.<cam>"]["info"]["nr3d.intrinsics"]`` when known.
+
+This module must not import torch: the robot side writes datasets without it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from nr3d_serve.errors import ConfigError, DatasetError
+
+CODEBASE_VERSION = "v3.0"
+IMAGE_PREFIX = "observation.images."
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+DEPTH_PATH = "depth/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.npy"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+INTRINSICS_KEY = "nr3d.intrinsics"
+# Index columns every v3.0 data file carries besides the feature columns.
+INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _vector_column(rows: np.ndarray) -> pa.Array:
+    """(N, D) float32 -> fixed-size list column, the shape HF datasets writes for ``Sequence(length=D)``."""
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    return pa.FixedSizeListArray.from_arrays(pa.array(rows.reshape(-1)), rows.shape[1])
+
+
+def _column_to_matrix(col: pa.ChunkedArray, dim: int, what: str) -> np.ndarray:
+    """A list / fixed-size-list column -> (N, dim) float32, without a Python loop over rows."""
+    arr = col.combine_chunks()
+    if (
+        pa.types.is_list(arr.type)
+        or pa.types.is_large_list(arr.type)
+        or pa.types.is_fixed_size_list(arr.type)
+    ):
+        flat = arr.flatten().to_numpy(zero_copy_only=False).astype(np.float32)
+    else:
+        flat = arr.to_numpy(zero_copy_only=False).astype(np.float32)
+    if flat.size != len(arr) * dim:
+        raise DatasetError(
+            f"column {what!r} holds {flat.size} values for {len(arr)} rows; expected {dim} per row"
+            " (the shape in meta/info.json)"
+        )
+    return flat.reshape(len(arr), dim)
+
+
+def _names_of(feature: Mapping[str, Any], dim: int) -> tuple[str, ...]:
+    """Feature ``names`` as a flat tuple: v3.0 writes a list; some converted datasets a {"motors": [...]} dict."""
+    names = feature.get("names")
+    if isinstance(names, Mapping):
+        names = next(iter(names.values()), None) if len(names) == 1 else None
+    if isinstance(names, (list, tuple)) and len(names) == dim and all(isinstance(n, str) for n in names):
+        return tuple(names)
+    return tuple(f"{i}" for i in range(dim))
+
+
+class _RunningStats:
+    """Exact min / max / mean / std over rows (float64 sums); for images, per channel over pixels in [0, 1]."""
+
+    def __init__(self, dim: int) -> None:
+        self.n = 0
+        self.s = np.zeros(dim)
+        self.ss = np.zeros(dim)
+        self.lo = np.full(dim, np.inf)
+        self.hi = np.full(dim, -np.inf)
+
+    def update(self, rows: np.ndarray) -> None:  # rows (N, dim)
+        rows = rows.astype(np.float64)
+        self.n += rows.shape[0]
+        self.s += rows.sum(0)
+        self.ss += (rows * rows).sum(0)
+        self.lo = np.minimum(self.lo, rows.min(0))
+        self.hi = np.maximum(self.hi, rows.max(0))
+
+    def to_dict(self, count: int, image: bool = False) -> dict[str, Any]:
+        mean = self.s / max(self.n, 1)
+        std = np.sqrt(np.maximum(self.ss / max(self.n, 1) - mean * mean, 0.0))
+        out = {"min": self.lo, "max": self.hi, "mean": mean, "std": std}
+        # LeRobot stores image stats as (C, 1, 1) so they broadcast over (C, H, W) tensors.
+        shaped = {k: (v.reshape(-1, 1, 1) if image else v).tolist() for k, v in out.items()}
+        return {**shaped, "count": [int(count)]}
+
+
+@dataclass
+class _Episode:
+    images: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    depth: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    state: list[np.ndarray] = field(default_factory=list)
+    action: list[np.ndarray] = field(default_factory=list)
+    tasks: list[str] = field(default_factory=list)
+
+
+class LeRobotWriter:
+    """Writes a LeRobotDataset v3.0 directory; nothing appears at ``root`` until :meth:`finalize` succeeds.
+
+    ``cameras``: names (``front`` -> feature ``observation.images.front``); ``image_size``: (H, W) for all cameras
+    or a dict per camera. ``intrinsics``: 3x3 pixel matrices at that size per camera, or None when unknown.
+    ``video=False`` stores frames as lossless PNG bytes in the data parquet (LeRobot dtype "image") instead of
+    lossy mp4v video. ``depth_cameras``: cameras whose ``add_frame(depth=...)`` maps (metres) are kept.
+    Use as a context manager to discard the partial dataset on an exception.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        fps: float,
+        robot_type: str,
+        cameras: Sequence[str],
+        image_size: tuple[int, int] | Mapping[str, tuple[int, int]],
+        state_names: Sequence[str],
+        action_names: Sequence[str],
+        intrinsics: Mapping[str, np.ndarray] | None = None,
+        *,
+        video: bool = True,
+        codec: str = "mp4v",
+        depth_cameras: Sequence[str] = (),
+        overwrite: bool = False,
+    ) -> None:
+        self.root = Path(root)
+        if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+            raise ConfigError(f"LeRobotWriter: fps must be a positive number, got {fps!r}")
+        self.cameras = tuple(str(c) for c in cameras)
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ConfigError(f"LeRobotWriter: need one or more unique camera names, got {list(cameras)}")
+        sizes = image_size if isinstance(image_size, Mapping) else dict.fromkeys(self.cameras, image_size)
+        try:
+            self.sizes = {c: (int(sizes[c][0]), int(sizes[c][1])) for c in self.cameras}
+        except (KeyError, TypeError, IndexError, ValueError) as e:
+            raise ConfigError(
+                f"LeRobotWriter: image_size must be (H, W) per camera, got {image_size!r}"
+            ) from e
+        if any(h <= 0 or w <= 0 for h, w in self.sizes.values()):
+            raise ConfigError(f"LeRobotWriter: image sizes must be positive, got {self.sizes}")
+        self.state_names = tuple(state_names)
+        self.action_names = tuple(action_names)
+        if not self.action_names:
+            raise ConfigError("LeRobotWriter: at least one action name is required")
+        self.intrinsics: dict[str, np.ndarray] | None = None
+        if intrinsics is not None:
+            missing = [c for c in self.cameras if c not in intrinsics]
+            if missing:
+                raise ConfigError(f"LeRobotWriter: intrinsics missing for cameras {missing}")
+            self.intrinsics = {}
+            for c in self.cameras:
+                k = np.asarray(intrinsics[c], dtype=np.float64)
+                if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+                    raise ConfigError(
+                        f"LeRobotWriter: intrinsics for {c!r} must be a finite 3x3, got {k.tolist()}"
+                    )
+                self.intrinsics[c] = k
+        unknown = [c for c in depth_cameras if c not in self.cameras]
+        if unknown:
+            raise ConfigError(
+                f"LeRobotWriter: depth cameras {unknown} are not among cameras {list(self.cameras)}"
+            )
+        self.depth_cameras = tuple(depth_cameras)
+        self.fps = float(fps)
+        self.robot_type = robot_type
+        self.video = video
+        self.codec = codec
+        if self.root.exists() and not overwrite:
+            raise DatasetError(f"dataset directory {str(self.root)!r} already exists (pass overwrite=True)")
+        self.overwrite = overwrite
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = Path(tempfile.mkdtemp(dir=self.root.parent, prefix=f".{self.root.name}.partial-"))
+        self._episode = _Episode()
+        self._rows: dict[str, list[np.ndarray]] = {k: [] for k in (STATE_KEY, ACTION_KEY, *INDEX_COLUMNS)}
+        self._png_rows: dict[str, list[bytes]] = {c: [] for c in self.cameras}
+        self._episodes: list[dict[str, Any]] = []
+        self._tasks: dict[str, int] = {}
+        self._writers: dict[str, cv2.VideoWriter] = {}
+        self._depth: dict[str, list[np.ndarray]] = {c: [] for c in self.depth_cameras}
+        self._stats = {
+            STATE_KEY: _RunningStats(len(self.state_names)),
+            ACTION_KEY: _RunningStats(len(self.action_names)),
+            **{IMAGE_PREFIX + c: _RunningStats(3) for c in self.cameras},
+        }
+        self._frames = 0
+        self._closed = False
+
+    # -- recording ----------------------------------------------------------------------------------------
+    def add_frame(
+        self,
+        images: Mapping[str, np.ndarray],
+        state: Sequence[float] | np.ndarray,
+        action: Sequence[float] | np.ndarray,
+        task: str,
+        depth: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
+        """Buffer one frame of the current episode (checked now, written by :meth:`save_episode`)."""
+        self._check_open()
+        for c in self.cameras:
+            if c not in images:
+                raise DatasetError(
+                    f"add_frame: no image for camera {c!r}; expected cameras {list(self.cameras)}"
+                )
+            img = np.asarray(images[c])
+            h, w = self.sizes[c]
+            if img.dtype != np.uint8 or img.shape != (h, w, 3):
+                raise DatasetError(
+                    f"add_frame: camera {c!r} image is {img.dtype} {img.shape}; expected uint8 ({h}, {w}, 3) RGB"
+                )
+            self._episode.images.setdefault(c, []).append(img.copy())
+        for c in self.depth_cameras:
+            d = None if depth is None else depth.get(c)
+            if d is None or np.asarray(d).shape != self.sizes[c]:
+                got = None if d is None else np.asarray(d).shape
+                raise DatasetError(
+                    f"add_frame: depth for camera {c!r} is {got}; expected a {self.sizes[c]} map"
+                )
+            self._episode.depth.setdefault(c, []).append(np.asarray(d, dtype=np.float16))
+        s = np.asarray(state, dtype=np.float32).reshape(-1)
+        a = np.asarray(action, dtype=np.float32).reshape(-1)
+        if s.shape != (len(self.state_names),) or not np.all(np.isfinite(s)):
+            raise DatasetError(
+                f"add_frame: state {s.tolist()} must be {len(self.state_names)} finite numbers"
+            )
+        if a.shape != (len(self.action_names),) or not np.all(np.isfinite(a)):
+            raise DatasetError(
+                f"add_frame: action {a.tolist()} must be {len(self.action_names)} finite numbers"
+            )
+        if not isinstance(task, str) or not task:
+            raise DatasetError(f"add_frame: task must be a non-empty string, got {task!r}")
+        self._episode.state.append(s)
+        self._episode.action.append(a)
+        self._episode.tasks.append(task)
+
+    def discard_episode(self) -> None:
+        """Drop the frames buffered since the last :meth:`save_episode` (e.g. a failed demonstration)."""
+        self._episode = _Episode()
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self._episodes)
+
+    def save_episode(self) -> int:
+        """Write the buffered frames as one episode; returns its episode index."""
+        self._check_open()
+        ep = self._episode
+        n = len(ep.action)
+        if n == 0:
+            raise DatasetError("save_episode: the current episode has no frames")
+        e_idx = len(self._episodes)
+        from_index = self._frames
+        task_idx = np.array([self._tasks.setdefault(t, len(self._tasks)) for t in ep.tasks], dtype=np.int64)
+        row: dict[str, Any] = {
+            "episode_index": e_idx,
+            "length": n,
+            "dataset_from_index": from_index,
+            "dataset_to_index": from_index + n,
+            "data/chunk_index": 0,
+            "data/file_index": 0,
+            "tasks": list(dict.fromkeys(ep.tasks)),
+            "meta/episodes/chunk_index": 0,
+            "meta/episodes/file_index": 0,
+        }
+        for c in self.cameras:
+            key = IMAGE_PREFIX + c
+            frames = ep.images[c]
+            self._stats[key].update(np.stack(frames).reshape(-1, 3) / 255.0)
+            if self.video:
+                writer = self._video_writer(c)
+                for img in frames:
+                    writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))  # OpenCV expects BGR
+                row.update(
+                    {
+                        f"videos/{key}/chunk_index": 0,
+                        f"videos/{key}/file_index": 0,
+                        f"videos/{key}/from_timestamp": from_index / self.fps,
+                        f"videos/{key}/to_timestamp": (from_index + n) / self.fps,
+                    }
+                )
+            else:
+                for img in frames:
+                    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                    if not ok:
+                        raise DatasetError(f"save_episode: PNG encoding failed for camera {c!r}")
+                    self._png_rows[c].append(buf.tobytes())
+        for c in self.depth_cameras:
+            self._depth[c].extend(ep.depth[c])
+        state = np.stack(ep.state) if self.state_names else np.zeros((n, 0), np.float32)
+        action = np.stack(ep.action)
+        if self.state_names:
+            self._stats[STATE_KEY].update(state)
+        self._stats[ACTION_KEY].update(action)
+        self._rows[STATE_KEY].append(state)
+        self._rows[ACTION_KEY].append(action)
+        self._rows["timestamp"].append(np.arange(n, dtype=np.float32) / np.float32(self.fps))
+        self._rows["frame_index"].append(np.arange(n, dtype=np.int64))
+        self._rows["episode_index"].append(np.full(n, e_idx, dtype=np.int64))
+        self._rows["index"].append(np.arange(from_index, from_index + n, dtype=np.int64))
+        self._rows["task_index"].append(task_idx)
+        self._episodes.append(row)
+        self._frames += n
+        self._episode = _Episode()
+        return e_idx
+
+    # -- finishing --------------------------------------------------------------------------------------
+    def finalize(self) -> Path:
+        """Write metadata and data, then move the directory into place atomically; returns ``root``."""
+        self._check_open()
+        if self._episode.action:
+            raise DatasetError(
+                f"finalize: {len(self._episode.action)} frames were added but not saved;"
+                " call save_episode() or discard_episode() first"
+            )
+        if not self._episodes:
+            raise DatasetError("finalize: no episodes were saved")
+        for w in self._writers.values():
+            w.release()
+        self._writers.clear()
+        self._write_data()
+        self._write_meta()
+        for c in self.depth_cameras:
+            path = self._tmp / DEPTH_PATH.format(video_key=IMAGE_PREFIX + c, chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, np.stack(self._depth[c]))
+        if self.root.exists():  # only with overwrite=True (checked in __init__)
+            old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
+            os.replace(self.root, old)
+            os.replace(self._tmp, self.root)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(self._tmp, self.root)
+        self._closed = True
+        return self.root
+
+    def abort(self) -> None:
+        """Discard everything written so far (the temp directory); ``root`` is left untouched."""
+        for w in self._writers.values():
+            w.release()
+        self._writers.clear()
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._closed = True
+
+    def __enter__(self) -> LeRobotWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if self._closed:
+            return
+        if exc_type is None:
+            self.finalize()
+        else:
+            self.abort()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise DatasetError(f"LeRobotWriter for {str(self.root)!r} is already finalized or aborted")
+
+    def _video_writer(self, cam: str) -> cv2.VideoWriter:
+        if cam not in self._writers:
+            path = self._tmp / VIDEO_PATH.format(video_key=IMAGE_PREFIX + cam, chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            h, w = self.sizes[cam]
+            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*self.codec), self.fps, (w, h))
+            if not writer.isOpened():
+                raise DatasetError(
+                    f"OpenCV cannot open a {self.codec!r} video writer for {str(path)!r};"
+                    " use codec='mp4v' or video=False (PNG frames)"
+                )
+            self._writers[cam] = writer
+        return self._writers[cam]
+
+    def _write_data(self) -> None:
+        cols: dict[str, pa.Array] = {}
+        if self.state_names:
+            cols[STATE_KEY] = _vector_column(np.concatenate(self._rows[STATE_KEY]))
+        cols[ACTION_KEY] = _vector_column(np.concatenate(self._rows[ACTION_KEY]))
+        for k in INDEX_COLUMNS:
+            cols[k] = pa.array(np.concatenate(self._rows[k]))
+        if not self.video:
+            img_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+            for c in self.cameras:
+                cols[IMAGE_PREFIX + c] = pa.array(
+                    [{"bytes": b, "path": None} for b in self._png_rows[c]], img_type
+                )
+        path = self._tmp / DATA_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(cols), path)
+
+    def _features(self) -> dict[str, Any]:
+        feats: dict[str, Any] = {}
+        for c in self.cameras:
+            h, w = self.sizes[c]
+            info: dict[str, Any] = {}
+            if self.video:
+                info = {
+                    "video.height": h,
+                    "video.width": w,
+                    "video.codec": self.codec,
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": False,
+                    "video.fps": self.fps,
+                    "video.channels": 3,
+                    "has_audio": False,
+                }
+            if self.intrinsics is not None:
+                info[INTRINSICS_KEY] = self.intrinsics[c].tolist()
+            feats[IMAGE_PREFIX + c] = {
+                "dtype": "video" if self.video else "image",
+                "shape": [h, w, 3],
+                "names": ["height", "width", "channels"],
+                "info": info,
+            }
+        if self.state_names:
+            feats[STATE_KEY] = {
+                "dtype": "float32",
+                "shape": [len(self.state_names)],
+                "names": list(self.state_names),
+            }
+        feats[ACTION_KEY] = {
+            "dtype": "float32",
+            "shape": [len(self.action_names)],
+            "names": list(self.action_names),
+        }
+        feats["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
+        for k in ("frame_index", "episode_index", "index", "task_index"):
+            feats[k] = {"dtype": "int64", "shape": [1], "names": None}
+        return feats
+
+    def _write_meta(self) -> None:
+        n_ep = len(self._episodes)
+        info: dict[str, Any] = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": self.robot_type,
+            "total_episodes": n_ep,
+            "total_frames": self._frames,
+            "total_tasks": len(self._tasks),
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": self.fps,
+            "splits": {"train": f"0:{n_ep}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.video else None,
+            "features": self._features(),
+        }
+        if self.depth_cameras:
+            info["nr3d"] = {
+                "depth": {
+                    "cameras": list(self.depth_cameras),
+                    "path": DEPTH_PATH,
+                    "unit": "m",
+                    "dtype": "float16",
+                }
+            }
+        _atomic_write_bytes(self._tmp / "meta/info.json", json.dumps(info, indent=2).encode())
+        stats = {k: s.to_dict(self._frames, image=k.startswith(IMAGE_PREFIX)) for k, s in self._stats.items()}
+        if not self.state_names:
+            stats.pop(STATE_KEY)
+        _atomic_write_bytes(self._tmp / "meta/stats.json", json.dumps(stats, indent=2).encode())
+        tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
+        pq.write_table(
+            pa.table(
+                {
+                    "task_index": pa.array([i for _, i in tasks], pa.int64()),
+                    "task": pa.array([t for t, _ in tasks], pa.string()),
+                }
+            ),
+            self._tmp / "meta/tasks.parquet",
+        )
+        ep_path = self._tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        ep_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(self._episodes), ep_path)
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """One episode: global frame rows ``[from_index, to_index)`` and the tasks it performs."""
+
+    index: int
+    length: int
+    from_index: int
+    to_index: int
+    tasks: tuple[str, ...]
+
+
+class LeRobotDataset:
+    """Reads a LeRobotDataset v3.0 directory (written here or by LeRobot), validating it on open.
+
+    Low-dimensional columns are loaded eagerly (arrays ordered by global frame index). Images are decoded once
+    per camera and size with OpenCV and cached as uint8 (N, H, W, 3) arrays: see :meth:`images`.
+    """
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"dataset directory {str(self.root)!r} does not exist")
+        info_path = self.root / "meta/info.json"
+        if not info_path.is_file():
+            raise DatasetError(f"{str(info_path)!r} is missing; expected a LeRobotDataset v3.0 directory")
+        try:
+            self.info: dict[str, Any] = json.loads(info_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{str(info_path)!r} is not valid JSON: {e}") from e
+        version = self.info.get("codebase_version")
+        if version != CODEBASE_VERSION:
+            raise DatasetError(
+                f"{str(info_path)!r} has codebase_version {version!r}; expected {CODEBASE_VERSION!r}"
+                " (convert older LeRobot datasets with LeRobot's v2.1 -> v3.0 converter)"
+            )
+        feats = self.info.get("features")
+        if not isinstance(feats, dict):
+            raise DatasetError(f"{str(info_path)!r} has no 'features' mapping")
+        self.features: dict[str, Any] = feats
+        try:
+            self.fps = float(self.info["fps"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise DatasetError(f"{str(info_path)!r}: 'fps' is missing or not a number") from e
+        self.camera_keys = tuple(
+            k for k, f in feats.items() if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("video", "image")
+        )
+        if not self.camera_keys:
+            raise DatasetError(
+                f"{str(info_path)!r} declares no camera features; expected 'observation.images.<cam>' with dtype"
+                f" video or image, found features {sorted(feats)}"
+            )
+        if ACTION_KEY not in feats:
+            raise DatasetError(f"{str(info_path)!r} has no 'action' feature; found features {sorted(feats)}")
+        self.cameras = tuple(k[len(IMAGE_PREFIX) :] for k in self.camera_keys)
+        self.image_sizes: dict[str, tuple[int, int]] = {}
+        for c, k in zip(self.cameras, self.camera_keys, strict=True):
+            shape = feats[k].get("shape", [])
+            names = feats[k].get("names") or []
+            if len(shape) != 3:
+                raise DatasetError(f"feature {k!r} has shape {shape}; expected (H, W, 3)")
+            # LeRobot writes (H, W, C) with names [height, width, channels]; a few datasets are channel-first.
+            h, w = (shape[1], shape[2]) if list(names)[:1] == ["channels"] else (shape[0], shape[1])
+            self.image_sizes[c] = (int(h), int(w))
+        a_dim = int(feats[ACTION_KEY]["shape"][0])
+        self.action_names = _names_of(feats[ACTION_KEY], a_dim)
+        s_dim = int(feats[STATE_KEY]["shape"][0]) if STATE_KEY in feats else 0
+        self.state_names = _names_of(feats[STATE_KEY], s_dim) if s_dim else ()
+        self._load_tables(s_dim, a_dim)
+        self._image_cache: dict[tuple[str, tuple[int, int] | None], np.ndarray] = {}
+
+    # -- metadata ---------------------------------------------------------------------------------------
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the first camera (all cameras of datasets written here share one size)."""
+        return self.image_sizes[self.cameras[0]]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.action.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def intrinsics(self) -> dict[str, np.ndarray] | None:
+        """Per-camera 3x3 float32 pixel intrinsics at the stored size, or None unless every camera has them."""
+        out = {}
+        for c, k in zip(self.cameras, self.camera_keys, strict=True):
+            m = (self.features[k].get("info") or {}).get(INTRINSICS_KEY)
+            if m is None:
+                return None
+            arr = np.asarray(m, dtype=np.float32)
+            if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
+                raise DatasetError(f"feature {k!r}: {INTRINSICS_KEY} must be a finite 3x3 matrix, got {m!r}")
+            out[c] = arr
+        return out
+
+    @property
+    def depth_cameras(self) -> tuple[str, ...]:
+        return tuple((self.info.get("nr3d") or {}).get("depth", {}).get("cameras", ()))
+
+    def stats_json(self) -> dict[str, Any]:
+        """meta/stats.json as written (empty dict when absent)."""
+        p = self.root / "meta/stats.json"
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+    # -- frames -----------------------------------------------------------------------------------------
+    def episode_slice(self, episode: int) -> slice:
+        ep = self.episodes[episode]
+        return slice(ep.from_index, ep.to_index)
+
+    def frame(self, i: int) -> dict[str, Any]:
+        """Frame ``i`` (global index): images per camera at the stored size, state, action and indices."""
+        if not 0 <= i < self.num_frames:
+            raise IndexError(f"frame {i} out of range [0, {self.num_frames})")
+        return {
+            "images": {c: self.images(c)[i] for c in self.cameras},
+            "state": self.state[i],
+            "action": self.action[i],
+            "timestamp": float(self.timestamp[i]),
+            "frame_index": int(self.frame_index[i]),
+            "episode_index": int(self.episode_index[i]),
+            "task": self.tasks[int(self.task_index[i])] if self.tasks else "",
+        }
+
+    def episode(self, e: int) -> dict[str, Any]:
+        """All frames of episode ``e`` as arrays: images {cam: (T, H, W, 3)}, state (T, S), action (T, A)."""
+        sl = self.episode_slice(e)
+        return {
+            "images": {c: self.images(c)[sl] for c in self.cameras},
+            "state": self.state[sl],
+            "action": self.action[sl],
+            "timestamp": self.timestamp[sl],
+        }
+
+    def images(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
+        """All frames of ``camera`` as uint8 (N, H, W, 3) RGB, resized to ``size`` (H, W) if given; cached."""
+        if camera not in self.cameras:
+            raise DatasetError(f"camera {camera!r} is not in this dataset; it has {list(self.cameras)}")
+        size = (
+            None if size is None or tuple(size) == self.image_sizes[camera] else (int(size[0]), int(size[1]))
+        )
+        key = (camera, size)
+        if key not in self._image_cache:
+            self._image_cache[key] = self._decode(camera, size)
+        return self._image_cache[key]
+
+    def depth(self, camera: str) -> np.ndarray:
+        """Ground-truth depth (metres) of ``camera`` as float32 (N, H, W), when the dataset recorded it."""
+        if camera not in self.depth_cameras:
+            raise DatasetError(f"dataset {str(self.root)!r} has no depth for camera {camera!r}")
+        tmpl = self.info["nr3d"]["depth"].get("path", DEPTH_PATH)
+        files = sorted((self.root / "depth" / (IMAGE_PREFIX + camera)).glob("chunk-*/file-*.npy"))
+        if not files:
+            raise DatasetError(f"depth files for {camera!r} are missing (expected {tmpl!r})")
+        d = np.concatenate([np.load(f) for f in files]).astype(np.float32)
+        if d.shape[0] != self.num_frames:
+            raise DatasetError(f"depth for {camera!r} has {d.shape[0]} frames; expected {self.num_frames}")
+        return d
+
+    # -- loading ----------------------------------------------------------------------------------------
+    def _load_tables(self, s_dim: int, a_dim: int) -> None:
+        data_files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
+        if not data_files:
+            raise DatasetError(
+                f"no data files under {str(self.root / 'data')!r}; expected {self.info.get('data_path', DATA_PATH)!r}"
+            )
+        table = pa.concat_tables([pq.read_table(f) for f in data_files], promote_options="permissive")
+        need = [ACTION_KEY, *INDEX_COLUMNS] + ([STATE_KEY] if s_dim else [])
+        missing = [k for k in need if k not in table.column_names]
+        if missing:
+            raise DatasetError(f"data files under {str(self.root / 'data')!r} lack columns {missing}")
+        order = np.argsort(table.column("index").to_numpy(), kind="stable")
+        table = table.take(pa.array(order))
+        self._table = table
+        self.action = _column_to_matrix(table.column(ACTION_KEY), a_dim, ACTION_KEY)
+        self.state = (
+            _column_to_matrix(table.column(STATE_KEY), s_dim, STATE_KEY)
+            if s_dim
+            else np.zeros((len(self.action), 0), np.float32)
+        )
+        self.timestamp = table.column("timestamp").to_numpy().astype(np.float64)
+        self.frame_index = table.column("frame_index").to_numpy().astype(np.int64)
+        self.episode_index = table.column("episode_index").to_numpy().astype(np.int64)
+        self.task_index = table.column("task_index").to_numpy().astype(np.int64)
+        index = table.column("index").to_numpy()
+        if not np.array_equal(index, np.arange(len(index))):
+            raise DatasetError("data files: the 'index' column is not 0..N-1 without gaps")
+        if not (np.all(np.isfinite(self.action)) and np.all(np.isfinite(self.state))):
+            raise DatasetError("data files: state or action contains NaN or infinite values")
+        self.tasks = self._load_tasks()
+        self._episode_rows = self._load_episodes()
+        self.episodes = []
+        for r in self._episode_rows:
+            ep = EpisodeInfo(
+                index=int(r["episode_index"]),
+                length=int(r["length"]),
+                from_index=int(r["dataset_from_index"]),
+                to_index=int(r["dataset_to_index"]),
+                tasks=tuple(r.get("tasks") or ()),
+            )
+            rows = self.episode_index[ep.from_index : ep.to_index]
+            if (
+                ep.to_index - ep.from_index != ep.length
+                or not np.all(rows == ep.index)
+                or len(rows) != ep.length
+            ):
+                raise DatasetError(
+                    f"episode {ep.index}: metadata says rows [{ep.from_index}, {ep.to_index}) (length {ep.length})"
+                    " but the data files disagree"
+                )
+            self.episodes.append(ep)
+        if sum(e.length for e in self.episodes) != self.num_frames:
+            raise DatasetError(
+                f"episodes cover {sum(e.length for e in self.episodes)} frames; data files hold {self.num_frames}"
+            )
+
+    def _load_tasks(self) -> list[str]:
+        p = self.root / "meta/tasks.parquet"
+        if not p.is_file():
+            raise DatasetError(f"{str(p)!r} is missing")
+        t = pq.read_table(p)
+        # Written here: columns task_index, task. Written by LeRobot via pandas: the task string is the index.
+        name_col = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
+        if name_col is None or "task_index" not in t.column_names:
+            raise DatasetError(f"{str(p)!r} lacks task / task_index columns (has {t.column_names})")
+        out = [""] * (int(max(t.column("task_index").to_pylist(), default=-1)) + 1)
+        for i, name in zip(t.column("task_index").to_pylist(), t.column(name_col).to_pylist(), strict=True):
+            out[int(i)] = str(name)
+        return out
+
+    def _load_episodes(self) -> list[dict[str, Any]]:
+        files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise DatasetError(
+                f"no episode metadata under {str(self.root / 'meta/episodes')!r}; expected {EPISODES_PATH!r}"
+            )
+        rows = [r for f in files for r in pq.read_table(f).to_pylist()]
+        need = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
+        for r in rows[:1]:
+            missing = [k for k in need if k not in r]
+            if missing:
+                raise DatasetError(f"episode metadata lacks columns {missing}")
+        return sorted(rows, key=lambda r: int(r["episode_index"]))
+
+    def _decode(self, camera: str, size: tuple[int, int] | None) -> np.ndarray:
+        key = IMAGE_PREFIX + camera
+        h, w = size or self.image_sizes[camera]
+        out = np.empty((self.num_frames, h, w, 3), dtype=np.uint8)
+
+        def put(i: int, bgr: np.ndarray) -> None:
+            if bgr.shape[:2] != (h, w):
+                # INTER_AREA averages when shrinking (no aliasing); trainer and service resize the same way.
+                bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i])
+
+        if self.features[key].get("dtype") == "image":
+            if key not in self._table.column_names:
+                raise DatasetError(f"data files lack the image column {key!r}")
+            for i, cell in enumerate(self._table.column(key).to_pylist()):
+                raw = cell.get("bytes") if isinstance(cell, dict) else None
+                img = None if raw is None else cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise DatasetError(f"frame {i} of {key!r}: image bytes missing or undecodable")
+                put(i, img)
+            return out
+        tmpl = self.info.get("video_path") or VIDEO_PATH
+        # video file -> {frame number in the file: global row}; each file is then decoded once, in order.
+        wanted: dict[Path, dict[int, int]] = {}
+        for ep, r in zip(self.episodes, self._episode_rows, strict=True):
+            try:
+                path = self.root / tmpl.format(
+                    video_key=key,
+                    chunk_index=int(r[f"videos/{key}/chunk_index"]),
+                    file_index=int(r[f"videos/{key}/file_index"]),
+                )
+                start = round(float(r[f"videos/{key}/from_timestamp"]) * self.fps)
+            except KeyError as e:
+                raise DatasetError(f"episode {ep.index} metadata lacks the video column {e.args[0]!r}") from e
+            wanted.setdefault(path, {}).update({start + j: ep.from_index + j for j in range(ep.length)})
+        for path, rows in wanted.items():
+            n = self._read_video(path, lambda k, bgr, rows=rows: put(rows[k], bgr) if k in rows else None)
+            if n <= max(rows):
+                raise DatasetError(
+                    f"video {str(path)!r} has {n} frames; the episode metadata needs {max(rows) + 1}"
+                )
+        return out
+
+    @staticmethod
+    def _read_video(path: Path, visit: Callable[[int, np.ndarray], None]) -> int:
+        """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frame count."""
+        if not path.is_file():
+            raise DatasetError(f"video file {str(path)!r} is missing")
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise DatasetError(
+                f"OpenCV cannot open {str(path)!r} (codec unsupported by this OpenCV build? AV1 videos from"
+                " LeRobot may need re-encoding to mp4v/h264)"
+            )
+        k = 0
+        try:
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                visit(k, bgr)
+                k += 1
+        finally:
+            cap.release()
+        return k

@@ -1,0 +1,201 @@
+"""LeRobot v3 writer -> reader round trip, metadata, statistics, and clear errors for broken datasets."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from nr3d_export.data.lerobot import LeRobotDataset, LeRobotWriter
+from nr3d_export.data.stats import compute_stats
+from nr3d_export.data.synthetic import write_synthetic_dataset
+
+from nr3d_serve.errors import ConfigError, DatasetError
+from nr3d_serve.spec import intrinsics_from_fov
+
+NAMES = tuple(f"j{i}.pos" for i in range(6))
+
+
+def _record(root, *, video=True, lengths=(20, 17), size=(64, 64), seed=0):
+    """Two episodes, two cameras; returns what was written so the test can compare."""
+    rng = np.random.default_rng(seed)
+    H, W = size
+    k = {"front": intrinsics_from_fov(H, W, 60.0), "side": intrinsics_from_fov(H, W, 45.0)}
+    written = {"front": [], "side": [], "state": [], "action": [], "task": []}
+    w = LeRobotWriter(root, 30, "koch", ["front", "side"], size, NAMES, NAMES, k, video=video)
+    for e, n in enumerate(lengths):
+        for t in range(n):
+            imgs = {}
+            for c, base in (("front", 40), ("side", 160)):
+                img = np.full((H, W, 3), base, np.uint8)
+                img[10 + t : 26 + t, 8 + 2 * e : 24 + 2 * e] = (220, 30, 30)  # a moving red block
+                imgs[c] = img
+                written[c].append(img)
+            s, a = rng.normal(size=6), rng.normal(size=6)
+            task = "pick" if e == 0 else "place"
+            w.add_frame(imgs, s, a, task)
+            written["state"].append(s)
+            written["action"].append(a)
+            written["task"].append(task)
+        w.save_episode()
+    w.finalize()
+    return k, written
+
+
+@pytest.mark.parametrize("video", [True, False])
+def test_round_trip(tmp_path, video):
+    root = tmp_path / "ds"
+    k, written = _record(root, video=video)
+    ds = LeRobotDataset(root)
+    assert ds.cameras == ("front", "side")
+    assert ds.image_sizes == {"front": (64, 64), "side": (64, 64)}
+    assert ds.state_names == NAMES and ds.action_names == NAMES
+    assert ds.fps == 30.0 and ds.num_frames == 37 and ds.num_episodes == 2
+    assert [(e.from_index, e.to_index, e.length) for e in ds.episodes] == [(0, 20, 20), (20, 37, 17)]
+    assert ds.episodes[1].tasks == ("place",)
+    np.testing.assert_allclose(ds.intrinsics["side"], k["side"], rtol=1e-6)
+    np.testing.assert_allclose(ds.state, np.array(written["state"], np.float32))
+    np.testing.assert_allclose(ds.action, np.array(written["action"], np.float32))
+    assert list(ds.frame_index[18:22]) == [18, 19, 0, 1]
+    assert list(ds.episode_index[18:22]) == [0, 0, 1, 1]
+    f = ds.frame(25)
+    assert f["task"] == "place" and f["episode_index"] == 1 and f["frame_index"] == 5
+    for cam in ("front", "side"):
+        got = ds.images(cam).astype(np.int16)
+        ref = np.array(written[cam], np.int16)
+        assert got.shape == (37, 64, 64, 3)
+        err = np.abs(got - ref)
+        if video:  # mp4v is lossy (colour shift of a few levels, soft edges), but every frame is in place
+            assert err.mean() < 6.0, err.mean()
+            for i in (0, 19, 20, 36):
+                red = np.argwhere((got[i, ..., 0] > 150) & (got[i, ..., 1] < 100))
+                ref_red = np.argwhere((ref[i, ..., 0] > 150) & (ref[i, ..., 1] < 100))
+                np.testing.assert_allclose(red.mean(0), ref_red.mean(0), atol=1.0)
+        else:  # PNG frames are exact
+            assert err.max() == 0
+    small = ds.images("front", (32, 48))
+    assert small.shape == (37, 32, 48, 3) and small.dtype == np.uint8
+    ep = ds.episode(1)
+    assert ep["images"]["side"].shape == (17, 64, 64, 3) and ep["action"].shape == (17, 6)
+
+
+def test_metadata_and_stats(tmp_path):
+    root = tmp_path / "ds"
+    _, written = _record(root)
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert info["total_episodes"] == 2 and info["total_frames"] == 37 and info["total_tasks"] == 2
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    assert info["features"]["observation.images.front"]["shape"] == [64, 64, 3]
+    assert info["features"]["action"]["names"] == list(NAMES)
+    assert (root / "videos/observation.images.side/chunk-000/file-000.mp4").is_file()
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert eps[1]["videos/observation.images.front/from_timestamp"] == pytest.approx(20 / 30)
+    assert eps[1]["videos/observation.images.front/to_timestamp"] == pytest.approx(37 / 30)
+    tasks = pq.read_table(root / "meta/tasks.parquet").to_pylist()
+    assert tasks == [{"task_index": 0, "task": "pick"}, {"task_index": 1, "task": "place"}]
+
+    stats_file = json.loads((root / "meta/stats.json").read_text())
+    a = np.array(written["action"], np.float64)
+    np.testing.assert_allclose(stats_file["action"]["mean"], a.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats_file["action"]["std"], a.std(0), rtol=1e-5, atol=1e-6)
+    assert stats_file["action"]["count"] == [37]
+    img_mean = np.array(stats_file["observation.images.front"]["mean"])
+    assert img_mean.shape == (3, 1, 1) and 0.0 < img_mean.min() < img_mean.max() < 1.0
+
+    ds = LeRobotDataset(root)
+    st = compute_stats(ds)
+    np.testing.assert_allclose(st["action"]["mean"], a.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(st["state"]["max"], np.array(written["state"]).max(0), rtol=1e-6)
+    only_first = compute_stats(ds, episodes=[0])
+    np.testing.assert_allclose(only_first["action"]["min"], a[:20].min(0), rtol=1e-6)
+
+
+def test_writer_is_atomic_and_validates(tmp_path):
+    root = tmp_path / "ds"
+    with (
+        pytest.raises(RuntimeError, match="crash"),
+        LeRobotWriter(root, 30, "koch", ["front"], (32, 32), NAMES, NAMES) as w,
+    ):
+        w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
+        w.save_episode()
+        raise RuntimeError("crash")
+    assert list(tmp_path.iterdir()) == []  # no dataset, no temp directory left behind
+
+    w = LeRobotWriter(root, 30, "koch", ["front"], (32, 32), NAMES, NAMES)
+    with pytest.raises(DatasetError, match=r"camera 'front' image is uint8 \(32, 31, 3\)"):
+        w.add_frame({"front": np.zeros((32, 31, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
+    with pytest.raises(DatasetError, match="no image for camera 'front'"):
+        w.add_frame({"back": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
+    with pytest.raises(DatasetError, match=r"action .*nan.* must be 6 finite numbers"):
+        w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), [0, 0, 0, 0, 0, np.nan], "t")
+    with pytest.raises(DatasetError, match="no episodes"):
+        w.finalize()
+    w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
+    w.discard_episode()  # a failed demonstration is dropped, not saved
+    w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.ones(6), "t")
+    w.save_episode()
+    w.finalize()
+    ds = LeRobotDataset(root)
+    assert ds.num_frames == 1 and ds.intrinsics is None
+    np.testing.assert_array_equal(ds.action, np.ones((1, 6), np.float32))
+    with pytest.raises(DatasetError, match="already exists"):
+        LeRobotWriter(root, 30, "koch", ["front"], (32, 32), NAMES, NAMES)
+    with pytest.raises(ConfigError, match=r"intrinsics missing for cameras \['side'\]"):
+        LeRobotWriter(
+            tmp_path / "x", 30, "k", ["front", "side"], (32, 32), NAMES, NAMES, {"front": np.eye(3)}
+        )
+
+
+def test_broken_datasets_raise_dataset_error_naming_the_problem(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        LeRobotDataset(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match=r"meta/info\.json' is missing"):
+        LeRobotDataset(tmp_path / "empty")
+
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=8, image_size=(32, 32))
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+
+    info_path.write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    with pytest.raises(DatasetError, match=r"codebase_version .v2\.1.; expected .v3\.0."):
+        LeRobotDataset(root)
+    feats = {k: v for k, v in info["features"].items() if k != "action"}
+    info_path.write_text(json.dumps({**info, "features": feats}))
+    with pytest.raises(DatasetError, match="no 'action' feature"):
+        LeRobotDataset(root)
+    info_path.write_text(json.dumps(info))
+
+    video = root / "videos/observation.images.side/chunk-000/file-000.mp4"
+    video.rename(video.with_suffix(".bak"))
+    ds = LeRobotDataset(root)  # metadata is fine; the missing video shows when frames are decoded
+    with pytest.raises(
+        DatasetError, match=r"video file .*observation\.images\.side.*file-000\.mp4' is missing"
+    ):
+        ds.images("side")
+    video.with_suffix(".bak").rename(video)
+
+    (root / "meta/tasks.parquet").unlink()
+    with pytest.raises(DatasetError, match=r"tasks\.parquet' is missing"):
+        LeRobotDataset(root)
+
+
+def test_synthetic_dataset_depth_and_no_intrinsics(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=5, fov_deg=None, depth=True)
+    ds = LeRobotDataset(root)
+    assert ds.intrinsics is None and ds.depth_cameras == ("front", "side")
+    d = ds.depth("front")
+    assert d.shape == (5, 64, 64) and d.dtype == np.float32
+    np.testing.assert_allclose(np.unique(d), [0.6, 1.0], atol=1e-3)  # float16 storage
+
+
+def test_reader_and_writer_do_not_import_torch():
+    code = (
+        "import sys, nr3d_export.data.lerobot, nr3d_export.data.stats, nr3d_export.data.synthetic;"
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
