@@ -1,0 +1,155 @@
+"""The service's settings: one pydantic-settings class read from ``NR3D_*`` environment variables.
+
+Read once at start-up (``load_settings()``); tests build ``Settings(...)`` directly. Every bad value stops the
+service with a :class:`ConfigError` naming the variable, the value given and what was expected.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from nr3d_serve.errors import ConfigError
+from nr3d_serve.zenoh_config import split_endpoints
+
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
+ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+CsvList = Annotated[list[str], NoDecode]
+
+
+def _split_csv(v: Any) -> Any:
+    """``"a, b"`` -> ``["a", "b"]``; lists pass through (tests and code give lists)."""
+    if isinstance(v, str):
+        return [p.strip() for p in v.split(",") if p.strip()]
+    return v
+
+
+def _default_instance() -> str:
+    raw = f"{socket.gethostname()}-{os.getpid()}"
+    return re.sub(r"[^A-Za-z0-9_\-.]", "_", raw)
+
+
+class Settings(BaseSettings):
+    """Everything an operator can set. Environment variable = ``NR3D_`` + the field name in capitals."""
+
+    model_config = SettingsConfigDict(env_prefix="NR3D_", extra="forbid", frozen=True)
+
+    # --- the policy
+    model: Path | None = Field(
+        None, description="ONNX policy file; unset -> the bundled nr3d_serve/models/default.onnx"
+    )
+    threads: int = Field(
+        0, ge=0, le=256, description="onnxruntime intra-op threads (0 = onnxruntime's choice)"
+    )
+    seed: int = Field(0, ge=0, description="seed of the generator that draws diffusion noise x_T")
+
+    # --- micro-batching (runtime.Batcher)
+    max_batch: int = Field(8, ge=1, le=256, description="most requests fused into one onnxruntime run")
+    batch_window_ms: float = Field(
+        1.0,
+        ge=0.0,
+        le=100.0,
+        description="when requests are already waiting, wait at most this long for more (a lone request never waits)",
+    )
+
+    # --- input limits
+    max_body_bytes: int = Field(16 << 20, ge=1024, description="largest HTTP body or Zenoh message accepted")
+    max_image_pixels: int = Field(
+        4096 * 4096, ge=1, description="largest image (width*height) accepted, checked before decoding"
+    )
+    max_frame_age_ms: float = Field(
+        500.0, ge=0.0, description="frames older than this are dropped as stale (0 disables the check)"
+    )
+
+    # --- HTTP
+    api_token: SecretStr | None = Field(
+        None, description="when set, /v1/* requires 'Authorization: Bearer <token>'"
+    )
+
+    # --- Zenoh
+    zenoh_enabled: bool = True
+    zenoh_mode: Literal["peer", "client", "router"] = "peer"
+    zenoh_listen: CsvList = Field(
+        default_factory=list, description="endpoints to listen on, e.g. tcp/0.0.0.0:7447"
+    )
+    zenoh_connect: CsvList = Field(default_factory=list, description="endpoints to connect to")
+    zenoh_config: Path | None = Field(
+        None, description="a zenoh JSON5 config file (TLS, auth, access control)"
+    )
+    zenoh_multicast: bool = Field(
+        False, description="multicast scouting (off: closed networks, explicit endpoints)"
+    )
+    robots: CsvList = Field(default_factory=lambda: ["*"], description="robot ids served, or '*' for all")
+    instance: str = Field(
+        default_factory=_default_instance, description="liveliness token nr3d/service/<instance>"
+    )
+    zenoh_workers: int = Field(16, ge=1, le=256, description="threads handling Zenoh frames and queries")
+
+    _split = field_validator("zenoh_listen", "zenoh_connect", "robots", mode="before")(_split_csv)
+
+    @field_validator("zenoh_listen", "zenoh_connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        return split_endpoints(v)
+
+    @field_validator("robots")
+    @classmethod
+    def _robots(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("at least one robot id (or '*') is required")
+        if "*" in v:
+            return ["*"]
+        for r in v:
+            if not ROBOT_ID_RE.match(r):
+                raise ValueError(f"robot id {r!r} may only use letters, digits, '_', '-', '.'")
+        return v
+
+    @field_validator("instance")
+    @classmethod
+    def _instance(cls, v: str) -> str:
+        if not ROBOT_ID_RE.match(v):
+            raise ValueError(f"instance {v!r} may only use letters, digits, '_', '-', '.'")
+        return v
+
+    @model_validator(mode="after")
+    def _files(self) -> Settings:
+        if self.zenoh_config is not None and not self.zenoh_config.is_file():
+            raise ValueError(f"NR3D_ZENOH_CONFIG: no such file {str(self.zenoh_config)!r}")
+        if self.model is not None and not self.model.is_file():
+            raise ValueError(f"NR3D_MODEL: no such file {str(self.model)!r}")
+        return self
+
+    def model_path(self) -> Path:
+        """The policy to load: ``NR3D_MODEL``, else the bundled default, else a ConfigError naming the variable."""
+        if self.model is not None:
+            return self.model
+        if DEFAULT_MODEL.is_file():
+            return DEFAULT_MODEL
+        raise ConfigError(
+            f"no policy to serve: set NR3D_MODEL to an exported .onnx file (the bundled default {DEFAULT_MODEL}"
+            " is not installed)"
+        )
+
+    def token(self) -> str | None:
+        return self.api_token.get_secret_value() if self.api_token is not None else None
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Settings from the environment (and ``overrides``), with pydantic's errors turned into one ConfigError."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            var = f"NR3D_{loc.upper()}" if loc else "settings"
+            got = err.get("input")
+            lines.append(f"{var}: {err['msg']} (got {got!r})" if loc else f"{err['msg']}")
+        raise ConfigError("invalid service settings:\n  " + "\n  ".join(lines)) from e
