@@ -1,0 +1,110 @@
+"""The service: ``uvicorn nr3d_serve.app:app``. Wires settings, the ONNX runtime, Zenoh, routes and metrics.
+
+Settings are read when the app starts (the lifespan), not at import, so importing this module is cheap and
+never fails; a bad setting or a missing model stops start-up with a ConfigError / CheckpointError naming it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
+
+from nr3d_serve import __version__
+from nr3d_serve.http import ApiError, error_response, ops, v1
+from nr3d_serve.metrics import Metrics
+from nr3d_serve.runtime import OnnxPolicy
+from nr3d_serve.settings import Settings, load_settings
+from nr3d_serve.zenoh_node import ZenohNode
+
+log = logging.getLogger("nr3d.serve")
+
+
+@dataclass
+class Service:
+    """What the routes need: read-only after start-up."""
+
+    settings: Settings
+    metrics: Metrics = field(default_factory=Metrics)
+    policy: OnnxPolicy | None = None
+    zenoh: ZenohNode | None = None
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A fresh app; ``settings=None`` reads ``NR3D_*`` from the environment at start-up."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        s = settings if settings is not None else load_settings()
+        service = Service(settings=s)
+        m = service.metrics
+        service.policy = OnnxPolicy(
+            s.model_path(),
+            threads=s.threads,
+            max_batch=s.max_batch,
+            batch_window_ms=s.batch_window_ms,
+            seed=s.seed,
+            max_image_pixels=s.max_image_pixels,
+            on_batch=m.observe_batch,
+        )
+        m.model_loaded.set(1)
+        log.info("policy %s loaded from %s", service.policy.spec.model_id, service.policy.path)
+        app.state.service = service
+        try:
+            if s.zenoh_enabled:
+                service.zenoh = ZenohNode(service.policy, s, m)
+                service.zenoh.start()
+            yield
+        finally:
+            if service.zenoh is not None:
+                service.zenoh.close()
+            service.policy.close()
+            m.model_loaded.set(0)
+
+    app = FastAPI(
+        title="nr3d policy service",
+        version=__version__,
+        description="NoReal3D policy inference over HTTP (this API) and Zenoh (docs/protocol.md).",
+        lifespan=lifespan,
+    )
+    app.include_router(ops)
+    app.include_router(v1)
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
+        return error_response(exc.status_code, exc.code, str(exc.detail), exc.headers)
+
+    def openapi() -> dict[str, Any]:
+        # name the loaded policy's cameras as the multipart parts of /v1/act
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title, version=app.version, description=app.description, routes=app.routes
+            )
+            service = getattr(app.state, "service", None)
+            if service is not None and service.policy is not None:
+                body = schema["paths"]["/v1/act"]["post"]["requestBody"]["content"]["multipart/form-data"][
+                    "schema"
+                ]
+                for cam in service.policy.spec.camera_names:
+                    body["properties"][cam] = {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "JPEG or PNG",
+                    }
+                state = ["state"] if service.policy.spec.state_dim else []
+                body["required"] = [*service.policy.spec.camera_names, *state]
+                app.openapi_schema = schema
+            return schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+app = create_app()

@@ -1,0 +1,476 @@
+"""The ONNX runtime side of a policy: decode, resize, scale intrinsics, micro-batch, run, answer.
+
+The path of one request (one robot, one instant)::
+
+    bytes (JPEG/PNG/rgb8) --decode_image--> (H0, W0, 3) uint8 --resize--> (H, W, 3) at the model's input size
+    intrinsics K (at H0 x W0) --scale_intrinsics(W/W0, H/H0)--> K at H x W
+    state (S,) --validated--> float32
+    -> Batcher: requests already waiting are stacked into (B, N_cam, H, W, 3) ... -> one session.run -> (B, T, A)
+
+The ONNX contract (docs/protocol.md, the exporter): inputs ``images`` uint8 (B, N_cam, H, W, 3), ``intrinsics``
+float32 (B, N_cam, 3, 3), ``state`` float32 (B, S) when the policy reads state, ``noise`` float32 (B, T, A) for
+diffusion heads (x_T of the DDIM sampler, drawn here from a seeded generator); output ``actions`` (B, T, A).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import struct
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nr3d_serve.errors import CheckpointError, InputError, Nr3dError
+from nr3d_serve.protocol import EncodedImage, FrameMessage
+from nr3d_serve.spec import ActionChunk, Observation, PolicySpec, intrinsics_from_fov, scale_intrinsics
+
+SUPPORTED_FORMAT_VERSIONS = ("1",)
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they carry the image size
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+# --- images ------------------------------------------------------------------------------------------------
+
+
+def sniff_format(data: bytes) -> str | None:
+    """'png', 'jpeg' or None from the leading bytes."""
+    if data[:8] == _PNG_SIG:
+        return "png"
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    return None
+
+
+def image_header_size(data: bytes, fmt: str) -> tuple[int, int]:
+    """(height, width) read from the PNG IHDR or the JPEG SOF segment, without decoding any pixel.
+
+    This is what stops decompression bombs: a 40-byte PNG may claim 50000x50000 pixels, and we refuse it here
+    before OpenCV allocates 7.5 GB for it.
+    """
+    if fmt == "png":
+        # signature (8) | length (4) | b"IHDR" | width u32 BE | height u32 BE
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise InputError("PNG image is truncated or lacks its IHDR header")
+        w, h = struct.unpack(">II", data[16:24])
+        return h, w
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise InputError(f"JPEG image is corrupt: expected a marker at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD9)):  # standalone markers carry no length
+            i += 2
+            continue
+        (seg_len,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                break
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return h, w
+        if marker == 0xDA:  # start of scan before any frame header
+            raise InputError("JPEG image is corrupt: scan data before the frame header (no SOF segment)")
+        i += 2 + seg_len
+    raise InputError("JPEG image is truncated: no frame header (SOF) found")
+
+
+def decode_image(
+    data: bytes, encoding: str | None, max_pixels: int, height: int = 0, width: int = 0, what: str = "image"
+) -> np.ndarray:
+    """JPEG/PNG bytes or packed rgb8 rows -> RGB uint8 (H, W, 3). ``encoding=None`` sniffs the format."""
+    if encoding == "rgb8":
+        if height <= 0 or width <= 0:
+            raise InputError(f"{what}: rgb8 needs a positive height and width, got {height}x{width}")
+        if height * width > max_pixels:
+            raise InputError(f"{what}: {width}x{height} pixels exceeds the limit of {max_pixels} pixels")
+        if len(data) != height * width * 3:
+            raise InputError(
+                f"{what}: rgb8 {width}x{height} needs {height * width * 3} bytes, got {len(data)}"
+            )
+        return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+    fmt = sniff_format(data)
+    if fmt is None:
+        head = bytes(data[:8])
+        raise InputError(f"{what}: not a JPEG or PNG image (starts with {head!r}); send JPEG, PNG or rgb8")
+    if encoding is not None and encoding != fmt:
+        raise InputError(f"{what}: declared encoding {encoding!r} but the bytes are {fmt}")
+    h, w = image_header_size(data, fmt)
+    if h <= 0 or w <= 0:
+        raise InputError(f"{what}: {fmt} header declares an empty image ({w}x{h})")
+    if h * w > max_pixels:
+        raise InputError(
+            f"{what}: {fmt} header declares {w}x{h} pixels, over the limit of {max_pixels} pixels"
+        )
+    # libjpeg fills a truncated scan with grey and only warns: insist on the end-of-image marker
+    if fmt == "jpeg" and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
+        raise InputError(f"{what}: JPEG image is truncated (no end-of-image marker)")
+    if fmt == "png" and b"IEND" not in data[-12:]:
+        raise InputError(f"{what}: PNG image is truncated (no IEND chunk)")
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape[:2] != (h, w):
+        raise InputError(f"{what}: {fmt} image could not be decoded (corrupt data)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def frame_to_observation(frame: FrameMessage, max_pixels: int) -> Observation:
+    """Decode every image of a wire frame; names the camera in every error."""
+    images: dict[str, np.ndarray] = {}
+    for im in frame.images:
+        if im.camera in images:
+            raise InputError(f"camera {im.camera!r} appears twice in the frame")
+        images[im.camera] = decode_image(
+            im.data, im.encoding, max_pixels, im.height, im.width, f"camera {im.camera!r}"
+        )
+    return Observation(images, frame.state, frame.intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)
+
+
+def encode_image(rgb: np.ndarray, camera: str, encoding: str = "jpeg", quality: int = 90) -> EncodedImage:
+    """RGB uint8 (H, W, 3) -> an EncodedImage for a frame message (used by clients and benchmarks)."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    h, w = rgb.shape[:2]
+    if encoding == "rgb8":
+        return EncodedImage(camera, "rgb8", rgb.tobytes(), h, w)
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, quality]) if encoding == "jpeg" else (".png", [])
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise InputError(f"camera {camera!r}: cannot encode image as {encoding}")
+    return EncodedImage(camera, encoding, buf.tobytes(), h, w)
+
+
+# --- the batcher -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Request:
+    images: np.ndarray  # (N_cam, H, W, 3) uint8
+    intrinsics: np.ndarray  # (N_cam, 3, 3) float32
+    state: np.ndarray  # (S,) float32
+    future: Future
+    t_submit: float
+
+
+class Batcher:
+    """Fuses requests that are already waiting into one run, on a dedicated thread.
+
+    A request that finds the queue empty runs at once (no window for a lone robot). Only while the runner is
+    busy do requests pile up; the next turn takes all of them (up to ``max_batch``) and, since others are
+    evidently arriving, waits up to ``window_s`` for more before running.
+    """
+
+    def __init__(self, run_batch: Any, max_batch: int, window_s: float, on_batch: Any = None) -> None:
+        self._run_batch = run_batch  # (list[_Request]) -> (B, T, A)
+        self._max_batch, self._window_s, self._on_batch = max_batch, window_s, on_batch
+        self._q: queue.SimpleQueue[_Request | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name="nr3d-batcher", daemon=True)
+        self._closed = False
+        self._thread.start()
+
+    def submit(self, req: _Request) -> Future:
+        if self._closed:
+            raise Nr3dError("the policy runtime is closed")
+        self._q.put(req)
+        return req.future
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._q.put(None)
+            self._thread.join(timeout=5.0)
+
+    def _loop(self) -> None:
+        while True:
+            first = self._q.get()
+            if first is None:
+                return
+            batch = [first]
+            stop = False
+            while len(batch) < self._max_batch:  # take what is already waiting
+                try:
+                    r = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if r is None:
+                    stop = True
+                    break
+                batch.append(r)
+            if len(batch) > 1 and self._window_s > 0 and not stop:
+                deadline = time.perf_counter() + self._window_s
+                while len(batch) < self._max_batch:
+                    left = deadline - time.perf_counter()
+                    if left <= 0:
+                        break
+                    try:
+                        r = self._q.get(timeout=left)
+                    except queue.Empty:
+                        break
+                    if r is None:
+                        stop = True
+                        break
+                    batch.append(r)
+            self._run(batch)
+            if stop:
+                return
+
+    def _run(self, batch: list[_Request]) -> None:
+        t0 = time.perf_counter()
+        try:
+            out = self._run_batch(batch)  # (B, T, A)
+        except Exception as e:  # a failed run fails every request in it, and the thread keeps serving
+            for r in batch:
+                r.future.set_exception(e)
+            return
+        t1 = time.perf_counter()
+        if self._on_batch is not None:
+            self._on_batch(len(batch), (t1 - t0) * 1e3)
+        for i, r in enumerate(batch):
+            r.future.set_result((out[i], (t0 - r.t_submit) * 1e3, (t1 - t0) * 1e3, len(batch)))
+
+
+# --- the ONNX policy ---------------------------------------------------------------------------------------
+
+
+def read_spec(metadata: dict[str, str], path: Path) -> PolicySpec:
+    version = metadata.get("nr3d.format_version")
+    if version is None or "nr3d.spec" not in metadata:
+        raise CheckpointError(
+            f"{path}: not an nr3d policy (no nr3d.format_version / nr3d.spec metadata); export it with nr3d-export"
+        )
+    if version not in SUPPORTED_FORMAT_VERSIONS:
+        raise CheckpointError(
+            f"{path}: nr3d format version {version!r} is not supported (this service reads {SUPPORTED_FORMAT_VERSIONS})"
+        )
+    try:
+        return PolicySpec.from_json(metadata["nr3d.spec"])
+    except Nr3dError as e:
+        raise CheckpointError(f"{path}: bad nr3d.spec metadata: {e}") from e
+
+
+class OnnxPolicy:
+    """A policy exported to ONNX, run by onnxruntime: implements :class:`nr3d_serve.spec.Policy`.
+
+    Thread-safe: many threads may call ``infer`` at once; their requests are micro-batched (see Batcher).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = 0,
+        max_batch: int = 8,
+        batch_window_ms: float = 1.0,
+        seed: int = 0,
+        max_image_pixels: int = 4096 * 4096,
+        on_batch: Any = None,
+    ) -> None:
+        import onnxruntime as ort  # the service's one heavy import, here rather than at module level
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise CheckpointError(f"policy file {str(self.path)!r} does not exist")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        try:
+            self._sess = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:
+            raise CheckpointError(f"{self.path}: onnxruntime cannot load it: {e}") from e
+        self.spec = read_spec(dict(self._sess.get_modelmeta().custom_metadata_map), self.path)
+        self._inputs = {i.name: i for i in self._sess.get_inputs()}
+        self._check_graph()
+        self.has_state = "state" in self._inputs
+        self.has_noise = "noise" in self._inputs
+        self.max_image_pixels = max_image_pixels
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._default_k = self._default_intrinsics()
+        self._batcher = Batcher(self._run_batch, max_batch, batch_window_ms / 1e3, on_batch)
+
+    # -- set-up checks
+    def _check_graph(self) -> None:
+        spec, p = self.spec, self.path
+        missing = [n for n in ("images", "intrinsics") if n not in self._inputs]
+        if missing:
+            raise CheckpointError(f"{p}: graph lacks input(s) {missing}; the nr3d ONNX contract needs them")
+        if [o.name for o in self._sess.get_outputs()][:1] != ["actions"]:
+            raise CheckpointError(f"{p}: graph's first output must be 'actions'")
+        img = self._inputs["images"]
+        if img.type != "tensor(uint8)":
+            raise CheckpointError(f"{p}: input 'images' must be uint8, the graph has {img.type}")
+        want = [None, len(spec.cameras), spec.cameras[0].height, spec.cameras[0].width, 3]
+        for axis, (have, need) in enumerate(zip(img.shape, want, strict=False)):
+            if need is not None and isinstance(have, int) and have != need:
+                raise CheckpointError(
+                    f"{p}: 'images' axis {axis} is {have} in the graph but the spec says {need}"
+                )
+        if len({(c.height, c.width) for c in spec.cameras}) != 1:
+            raise CheckpointError(f"{p}: all cameras must share one input size, spec has {spec.cameras}")
+        if ("state" in self._inputs) != (spec.state_dim > 0):
+            raise CheckpointError(
+                f"{p}: spec has {spec.state_dim} state names but the graph {'has' if 'state' in self._inputs else 'lacks'}"
+                " a 'state' input"
+            )
+        if ("noise" in self._inputs) != (spec.head == "diffusion"):
+            raise CheckpointError(f"{p}: head {spec.head!r} but the graph's 'noise' input presence disagrees")
+
+    def _default_intrinsics(self) -> dict[str, np.ndarray] | None:
+        """Per-camera K at the model input size from ``spec.extra['default_intrinsics']`` (camera -> 3x3)."""
+        raw = self.spec.extra.get("default_intrinsics")
+        if raw is None:
+            return None
+        try:
+            out = {c.name: np.asarray(raw[c.name], dtype=np.float32).reshape(3, 3) for c in self.spec.cameras}
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{self.path}: bad default_intrinsics in nr3d.spec extra: {e}") from e
+        for k in out.values():
+            _check_k(k, "default intrinsics")
+        return out
+
+    # -- the Policy interface
+    def infer(self, obs: Observation) -> ActionChunk:
+        t0 = time.perf_counter()
+        return self.infer_prepared(*self.prepare(obs), seq=obs.seq, stamp_ns=obs.stamp_ns, t0=t0)
+
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(self._seed)
+
+    def close(self) -> None:
+        self._batcher.close()
+
+    def infer_frame(self, frame: FrameMessage) -> ActionChunk:
+        """Decode a wire frame and infer; ``timing_ms['decode']`` includes decoding and resizing."""
+        t0 = time.perf_counter()
+        obs = frame_to_observation(frame, self.max_image_pixels)
+        prep = self.prepare(obs)
+        return self.infer_prepared(*prep, seq=frame.seq, stamp_ns=frame.stamp_ns, t0=t0)
+
+    # -- the steps
+    def prepare(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Observation -> (images (N, H, W, 3) uint8, intrinsics (N, 3, 3) float32, state (S,) float32)."""
+        spec = self.spec
+        names = set(spec.camera_names)
+        unknown = sorted(set(obs.images) - names)
+        missing = [n for n in spec.camera_names if n not in obs.images]
+        if unknown or missing:
+            raise InputError(
+                f"cameras do not match the policy: missing {missing}, unknown {unknown}; expected {list(spec.camera_names)}"
+            )
+        if obs.intrinsics is not None:
+            extra = sorted(set(obs.intrinsics) - names)
+            if extra:
+                raise InputError(
+                    f"intrinsics for unknown camera(s) {extra}; expected {list(spec.camera_names)}"
+                )
+        ims, ks = [], []
+        for cam in spec.cameras:
+            im = obs.images[cam.name]
+            if not (
+                isinstance(im, np.ndarray) and im.dtype == np.uint8 and im.ndim == 3 and im.shape[2] == 3
+            ):
+                desc = f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray) else type(im).__name__
+                raise InputError(f"camera {cam.name!r}: image must be uint8 (H, W, 3) RGB, got {desc}")
+            h0, w0 = im.shape[:2]
+            if h0 * w0 > self.max_image_pixels:
+                raise InputError(
+                    f"camera {cam.name!r}: {w0}x{h0} exceeds the limit of {self.max_image_pixels} pixels"
+                )
+            if (h0, w0) != (cam.height, cam.width):
+                # INTER_AREA averages when shrinking (no aliasing); linear when enlarging
+                interp = cv2.INTER_AREA if h0 * w0 > cam.height * cam.width else cv2.INTER_LINEAR
+                im = cv2.resize(im, (cam.width, cam.height), interpolation=interp)
+            ims.append(im)
+            ks.append(self._intrinsics_for(cam.name, obs.intrinsics, h0, w0, cam.height, cam.width))
+        state = np.asarray(obs.state, dtype=np.float64).reshape(-1)
+        if state.size != spec.state_dim:
+            raise InputError(
+                f"state has {state.size} values, the policy expects {spec.state_dim} ({list(spec.state_names)})"
+            )
+        if not np.all(np.isfinite(state)):
+            raise InputError(f"state contains NaN or infinite values: {state.tolist()}")
+        return np.stack(ims), np.stack(ks), state.astype(np.float32)
+
+    def _intrinsics_for(
+        self, name: str, given: dict[str, np.ndarray] | None, h0: int, w0: int, h: int, w: int
+    ) -> np.ndarray:
+        if given is not None and name in given:
+            k = np.asarray(given[name], dtype=np.float64)
+            if k.shape != (3, 3) and k.size == 9:
+                k = k.reshape(3, 3)
+            if k.shape != (3, 3):
+                raise InputError(f"intrinsics for camera {name!r} must be 3x3, got shape {k.shape}")
+            _check_k(k, f"intrinsics for camera {name!r}")
+            return scale_intrinsics(k, w / w0, h / h0)  # K was for the image as sent (h0 x w0)
+        if self._default_k is not None:
+            return self._default_k[name]
+        if self.spec.intrinsics_required:
+            raise InputError(
+                f"intrinsics for camera {name!r} are required by this policy and the model has no defaults;"
+                " send a 3x3 matrix for it"
+            )
+        return intrinsics_from_fov(h, w, 60.0)  # implicit-intrinsics policy: the graph ignores it
+
+    def infer_prepared(
+        self,
+        images: np.ndarray,
+        intrinsics: np.ndarray,
+        state: np.ndarray,
+        seq: int = 0,
+        stamp_ns: int = 0,
+        t0: float | None = None,
+    ) -> ActionChunk:
+        t_sub = time.perf_counter()
+        t0 = t_sub if t0 is None else t0
+        fut = self._batcher.submit(_Request(images, intrinsics, state, Future(), t_sub))
+        actions, queue_ms, infer_ms, _batch_size = fut.result()
+        if not np.all(np.isfinite(actions)):
+            raise InputError("the policy produced NaN or infinite actions for this input; nothing sent")
+        total = (time.perf_counter() - t0) * 1e3
+        timing = {"decode": (t_sub - t0) * 1e3, "queue": queue_ms, "inference": infer_ms, "total": total}
+        return ActionChunk(
+            actions=actions,
+            names=self.spec.action_names,
+            seq=seq,
+            frame_stamp_ns=stamp_ns,
+            model_id=self.spec.model_id,
+            timing_ms=timing,
+        )
+
+    def _run_batch(self, batch: list[_Request]) -> np.ndarray:
+        feeds: dict[str, np.ndarray] = {
+            "images": np.stack([r.images for r in batch]),  # (B, N, H, W, 3)
+            "intrinsics": np.stack([r.intrinsics for r in batch]).astype(np.float32),  # (B, N, 3, 3)
+        }
+        if self.has_state:
+            feeds["state"] = np.stack([r.state for r in batch])  # (B, S)
+        if self.has_noise:
+            shape = (len(batch), self.spec.chunk_size, self.spec.action_dim)
+            feeds["noise"] = self._rng.standard_normal(shape, dtype=np.float32)  # x_T ~ N(0, I)
+        (out,) = self._sess.run(["actions"], feeds)
+        out = np.asarray(out, dtype=np.float32)  # (B, T, A)
+        if out.shape != (len(batch), self.spec.chunk_size, self.spec.action_dim):
+            raise CheckpointError(
+                f"{self.path}: graph answered shape {out.shape}, spec says"
+                f" ({len(batch)}, {self.spec.chunk_size}, {self.spec.action_dim})"
+            )
+        return out
+
+
+def _check_k(k: np.ndarray, what: str) -> None:
+    if not np.all(np.isfinite(k)):
+        raise InputError(f"{what} contain NaN or infinite values: {np.asarray(k).tolist()}")
+    fx, fy = float(k[0, 0]), float(k[1, 1])
+    if not (fx > 0 and fy > 0):
+        raise InputError(f"{what}: focal lengths must be positive, got fx={fx}, fy={fy}")
+    if (
+        not math.isclose(float(k[2, 2]), 1.0, abs_tol=1e-6)
+        or abs(float(k[2, 0])) + abs(float(k[2, 1])) > 1e-6
+    ):
+        raise InputError(f"{what}: last row must be [0, 0, 1], got {np.asarray(k)[2].tolist()}")

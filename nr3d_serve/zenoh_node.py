@@ -1,0 +1,191 @@
+"""The service's Zenoh side: the ``act`` queryable, the ``frame`` subscriber, the ``actions`` publishers.
+
+Key expressions (docs/protocol.md), for each served robot id ``<r>`` (``*`` by default):
+
+- ``nr3d/<r>/act``     queryable: query payload = frame message, reply = actions or error message;
+- ``nr3d/<r>/frame``   subscriber: newest frame wins per robot; the answer goes to ``nr3d/<r>/actions``;
+- ``nr3d/<r>/spec``    queryable: reply = the PolicySpec as JSON (what ``GET /v1/policy`` returns);
+- ``nr3d/service/<instance>`` liveliness token while the service is up.
+
+Zenoh's callbacks run on its own threads: they only hand work to a thread pool, so a slow inference never
+stalls Zenoh's network I/O, and several robots' requests reach the micro-batcher at the same time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import zenoh
+
+from nr3d_serve.errors import InputError, Nr3dError, ProtocolError
+from nr3d_serve.metrics import Metrics
+from nr3d_serve.protocol import ErrorMessage, age_ms, decode_frame, encode_actions, encode_error
+from nr3d_serve.runtime import OnnxPolicy
+from nr3d_serve.settings import Settings
+from nr3d_serve.zenoh_config import config_from_settings, open_session
+
+log = logging.getLogger("nr3d.zenoh")
+
+# Actions are the control loop's input: sent at once (express, no batching), above ordinary data, and dropped
+# rather than queued when the link is congested (a late chunk is worthless; the next frame brings a fresh one).
+# REAL_TIME is left for emergency stops.
+ACTIONS_QOS: dict[str, Any] = {
+    "express": True,
+    "priority": zenoh.Priority.INTERACTIVE_HIGH,
+    "congestion_control": zenoh.CongestionControl.DROP,
+}
+REPLY_QOS: dict[str, Any] = {"express": True, "priority": zenoh.Priority.INTERACTIVE_HIGH}
+
+
+def robot_of(key: str) -> str:
+    """``nr3d/<robot>/act`` -> ``<robot>``."""
+    parts = key.split("/")
+    return parts[1] if len(parts) >= 3 else ""
+
+
+class ZenohNode:
+    """Owns one zenoh session for the service; ``start()`` declares everything, ``close()`` undeclares it."""
+
+    def __init__(self, policy: OnnxPolicy, settings: Settings, metrics: Metrics) -> None:
+        self.policy, self.settings, self.metrics = policy, settings, metrics
+        self.session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._pool = ThreadPoolExecutor(settings.zenoh_workers, thread_name_prefix="nr3d-zenoh")
+        self._lock = threading.Lock()
+        self._busy: set[str] = set()  # robots with a frame in flight
+        self._pending: dict[str, bytes] = {}  # robot -> newest frame waiting (newest wins)
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._spec_json = json.dumps(policy.spec.to_dict()).encode()
+
+    @property
+    def up(self) -> bool:
+        return self.session is not None and not self.session.is_closed()
+
+    def start(self) -> None:
+        self.session = open_session(config_from_settings(self.settings))
+        s = self.session
+        for r in self.settings.robots:
+            self._decls.append(s.declare_queryable(f"nr3d/{r}/act", self._on_query))
+            self._decls.append(s.declare_queryable(f"nr3d/{r}/spec", self._on_spec))
+            self._decls.append(s.declare_subscriber(f"nr3d/{r}/frame", self._on_frame))
+        self._decls.append(s.liveliness().declare_token(f"nr3d/service/{self.settings.instance}"))
+        log.info("zenoh up: robots %s, instance %s", self.settings.robots, self.settings.instance)
+
+    def close(self) -> None:
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception as e:  # already gone with a closed session: nothing left to release
+                log.debug("undeclare failed: %s", e)
+        self._decls.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # -- the one request path both transports of Zenoh share
+    def process(self, robot: str, payload: bytes, kind: str) -> bytes:
+        """A frame message's bytes -> the encoded actions or error message. Never raises."""
+        m, seq = self.metrics, None
+        try:
+            if len(payload) > self.settings.max_body_bytes:
+                raise ProtocolError(
+                    f"message of {len(payload)} bytes exceeds the limit of {self.settings.max_body_bytes}"
+                )
+            frame = decode_frame(payload)
+            seq = frame.seq
+            if frame.robot_id and frame.robot_id != robot:
+                raise ProtocolError(
+                    f"frame's robot_id {frame.robot_id!r} does not match the key's robot {robot!r}"
+                )
+            max_age = self.settings.max_frame_age_ms
+            if max_age > 0 and frame.stamp_ns > 0:
+                age = age_ms(frame.stamp_ns)
+                if age > max_age:
+                    m.stale_dropped.inc()
+                    return self._error(
+                        robot, "stale", f"frame {seq} is {age:.0f} ms old (max {max_age:.0f} ms)", seq, kind
+                    )
+            chunk = self.policy.infer_frame(frame)
+        except (ProtocolError, InputError) as e:
+            return self._error(robot, "bad_request", str(e), seq, kind)
+        except Nr3dError as e:
+            return self._error(robot, "internal", str(e), seq, kind)
+        except Exception as e:  # a bug must not kill the node: answer it, log it
+            log.exception("zenoh %s for robot %r failed", kind, robot)
+            return self._error(robot, "internal", f"{type(e).__name__}: {e}", seq, kind)
+        m.requests.labels("zenoh", "ok").inc()
+        m.observe_timing(chunk.timing_ms)
+        return encode_actions(chunk, robot_id=robot)
+
+    def _error(self, robot: str, code: str, message: str, seq: int | None, kind: str) -> bytes:
+        self.metrics.requests.labels("zenoh", code).inc()
+        self.metrics.zenoh_errors.labels(code).inc()
+        log.info("zenoh %s from %r refused (%s): %s", kind, robot, code, message)
+        return encode_error(ErrorMessage(code, message, seq, robot))
+
+    # -- queryable: request/reply
+    def _on_query(self, query: zenoh.Query) -> None:
+        self.metrics.zenoh_messages.labels("act").inc()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            self._pool.submit(self._answer, query, str(query.key_expr), payload)
+        except RuntimeError:  # pool shut down: the service is stopping
+            query.reply(query.key_expr, encode_error(ErrorMessage("unavailable", "service is shutting down")))
+
+    def _answer(self, query: zenoh.Query, key: str, payload: bytes) -> None:
+        out = self.process(robot_of(key), payload, "act")
+        try:
+            query.reply(key, out, **REPLY_QOS)
+        except Exception as e:  # the querier gave up (timeout): nothing to answer any more
+            log.info("reply on %s failed: %s", key, e)
+        finally:
+            query.drop()  # finalises the query at once: the querier's get() ends without waiting for a timeout
+
+    def _on_spec(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(str(query.key_expr), self._spec_json, **REPLY_QOS)
+        finally:
+            query.drop()
+
+    # -- subscriber: newest frame wins per robot
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        self.metrics.zenoh_messages.labels("frame").inc()
+        robot = robot_of(str(sample.key_expr))
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if robot in self._busy:
+                if robot in self._pending:
+                    self.metrics.superseded.inc()
+                self._pending[robot] = payload
+                return
+            self._busy.add(robot)
+        with contextlib.suppress(RuntimeError):  # the pool is shut down: the service is stopping
+            self._pool.submit(self._frame_worker, robot, payload)
+
+    def _frame_worker(self, robot: str, payload: bytes | None) -> None:
+        while payload is not None:
+            out = self.process(robot, payload, "frame")
+            try:
+                self._publisher(robot).put(out)
+            except Exception as e:
+                log.warning("publishing actions for %r failed: %s", robot, e)
+            with self._lock:
+                payload = self._pending.pop(robot, None)
+                if payload is None:
+                    self._busy.discard(robot)
+
+    def _publisher(self, robot: str) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get(robot)
+            if pub is None:
+                assert self.session is not None
+                pub = self.session.declare_publisher(f"nr3d/{robot}/actions", **ACTIONS_QOS)
+                self._publishers[robot] = pub
+                self._decls.append(pub)
+            return pub
