@@ -13,7 +13,23 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it (an explicit table, so readers and tools can follow it)
 _LAZY: dict[str, str] = {
+    # config (torch-free)
+    "PolicyConfig": "nr3d_export.config",
+    "TrainConfig": "nr3d_export.config",
+    "Nr3dConfig": "nr3d_export.config",
+    "PRESETS": "nr3d_export.config",
+    "get_config": "nr3d_export.config",
+    "config_to_dict": "nr3d_export.config",
+    "config_from_dict": "nr3d_export.config",
+    # model (torch)
     "pseudo_point_map": "nr3d_export.model.pseudo_points",
+    "Nr3dPolicy": "nr3d_export.model.policy",
+    "build_policy": "nr3d_export.model.policy",
+    # checkpoints (torch)
+    "CHECKPOINT_FORMAT_VERSION": "nr3d_export.checkpoint",
+    "save_checkpoint": "nr3d_export.checkpoint",
+    "load_checkpoint": "nr3d_export.checkpoint",
+    "LoadedCheckpoint": "nr3d_export.checkpoint",
 }
 
 

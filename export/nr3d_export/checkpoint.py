@@ -1,0 +1,133 @@
+"""Checkpoints: the config, the weights (normalisation statistics included), the step, the optimiser state.
+
+A checkpoint is a plain dict of tensors, dicts, lists, strings and numbers, so it loads with
+``torch.load(path, weights_only=True)`` (no pickled code). The config inside rebuilds the model on its own.
+Writes are atomic (temporary file in the same directory, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from nr3d_serve.errors import CheckpointError, ConfigError
+
+from .config import Nr3dConfig, config_from_dict, config_to_dict
+from .model.policy import Nr3dPolicy
+
+CHECKPOINT_FORMAT = "nr3d-checkpoint"
+CHECKPOINT_FORMAT_VERSION = 1
+
+
+@dataclass
+class LoadedCheckpoint:
+    policy: Nr3dPolicy  # in eval mode, on ``map_location``
+    config: Nr3dConfig
+    step: int = 0
+    optimizer_state: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    policy: Nr3dPolicy,
+    cfg: Nr3dConfig,
+    *,
+    step: int = 0,
+    optimizer_state: dict[str, Any] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write ``policy``'s weights with ``cfg`` to ``path`` atomically (no half-written file on any failure).
+
+    ``extra`` must hold only tensors, dicts, lists, strings and numbers (e.g. RNG states, loss history).
+    """
+    path = Path(path)
+    # unwrap DistributedDataParallel (.module) and torch.compile (._orig_mod) so keys stay those of Nr3dPolicy
+    for _ in range(3):
+        if isinstance(policy, Nr3dPolicy):
+            break
+        policy = getattr(policy, "module", None) or getattr(policy, "_orig_mod", policy)
+    if not isinstance(policy, Nr3dPolicy):
+        raise ConfigError(f"save_checkpoint needs an Nr3dPolicy, got {type(policy).__name__}")
+    if cfg.policy != policy.cfg:
+        raise ConfigError("save_checkpoint: cfg.policy differs from the config the policy was built with")
+    state_dict = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "config": config_to_dict(cfg),
+        "state_dict": state_dict,
+        "step": int(step),
+        "optimizer_state": optimizer_state,
+        "extra": dict(extra or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> LoadedCheckpoint:
+    """Rebuild the policy of a checkpoint (eval mode). Missing, corrupt, foreign or newer-format files raise
+    CheckpointError naming the file and the problem."""
+    path = Path(path)
+    where = f"checkpoint {str(path)!r}"
+    if not path.is_file():
+        raise CheckpointError(f"{where} does not exist" if not path.exists() else f"{where} is not a file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # zip, pickle and EOF errors of all kinds: the file is not a readable torch file
+        raise CheckpointError(f"{where} is not a readable torch checkpoint (corrupt or foreign): {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        kind = (
+            type(payload).__name__
+            if not isinstance(payload, dict)
+            else f"dict with keys {sorted(payload)[:6]}"
+        )
+        raise CheckpointError(
+            f"{where} is not an nr3d checkpoint (found a {kind}; expected format {CHECKPOINT_FORMAT!r})"
+        )
+    version = payload.get("format_version")
+    if not isinstance(version, int):
+        raise CheckpointError(f"{where} has no integer format_version (got {version!r})")
+    if version > CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            f"{where} has format_version {version}, newer than this nr3d reads ({CHECKPOINT_FORMAT_VERSION});"
+            " upgrade nr3d"
+        )
+    try:
+        cfg = config_from_dict(payload["config"])
+    except (KeyError, ConfigError) as e:
+        raise CheckpointError(f"{where} holds an invalid config: {e}") from e
+    state_dict = payload.get("state_dict")
+    if not isinstance(state_dict, dict):
+        raise CheckpointError(f"{where} has no state_dict")
+    try:
+        policy = Nr3dPolicy(cfg.policy, load_weights=False)
+        policy.load_state_dict(state_dict, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{where}: weights do not match the config inside it: {e}") from e
+    policy.to(map_location).eval()
+    return LoadedCheckpoint(
+        policy=policy,
+        config=cfg,
+        step=int(payload.get("step", 0)),
+        optimizer_state=payload.get("optimizer_state"),
+        extra=dict(payload.get("extra") or {}),
+        path=path,
+    )

@@ -1,0 +1,90 @@
+"""M_depth: the lightweight encoder-decoder that predicts relative disparity at input resolution (paper Sec. 3.1.1).
+
+Trained end-to-end with the policy (no depth supervision), optionally pretrained on RGB-D pairs with the
+scale-and-shift-invariant loss in ``nr3d_export.depth_pretrain``. Its output is only defined up to an affine map:
+the pseudo point generator min-max normalises it away. Depth Anything V2 Small can stand in (local weights only).
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nr3d_serve.errors import CheckpointError, ConfigError
+
+
+def _conv_block(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    groups = max(1, c_out // 8)  # GroupNorm: batch-size independent, no running statistics to drift
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False),
+        nn.GroupNorm(groups, c_out),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False),
+        nn.GroupNorm(groups, c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class DepthUNet(nn.Module):
+    """A small U-Net: len(channels) stride-2 stages down, bilinear up with skips, one disparity channel out."""
+
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64)) -> None:
+        super().__init__()
+        self.stem = _conv_block(3, channels[0], 1)
+        self.down = nn.ModuleList(_conv_block(a, b, 2) for a, b in itertools.pairwise(channels))
+        ups = list(reversed(channels))
+        self.up = nn.ModuleList(_conv_block(a + b, b, 1) for a, b in itertools.pairwise(ups))
+        self.out = nn.Conv2d(channels[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) normalised RGB -> (B, 1, H, W) relative disparity (arbitrary scale and shift)."""
+        skips = [self.stem(x)]  # (B, c0, H, W)
+        for stage in self.down:
+            skips.append(stage(skips[-1]))  # (B, ci, H/2^i, W/2^i)
+        y = skips.pop()
+        for stage in self.up:
+            skip = skips.pop()
+            y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            y = stage(torch.cat([y, skip], dim=1))
+        return self.out(y)  # (B, 1, H, W)
+
+
+class DepthAnythingV2(nn.Module):
+    """Depth Anything V2 (Small) through Hugging Face ``transformers``, from a local directory only.
+
+    Input is resized to a multiple of 14 (the ViT patch); its non-negative relative disparity is resized back to
+    the input resolution. Never fetches weights (``local_files_only=True``).
+    """
+
+    def __init__(self, path: str) -> None:
+        super().__init__()
+        try:
+            from transformers import DepthAnythingForDepthEstimation
+        except ImportError as e:
+            raise ConfigError(
+                "policy.depth_model = 'depth_anything_v2' needs the 'transformers' package, which is not"
+                " installed: pip install transformers (weights are read from policy.depth_model_path only)"
+            ) from e
+        if not Path(path).is_dir():
+            raise CheckpointError(f"Depth Anything V2 weights directory {path!r} does not exist")
+        self.net = DepthAnythingForDepthEstimation.from_pretrained(path, local_files_only=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        hh, ww = max(14, round(h / 14) * 14), max(14, round(w / 14) * 14)
+        y = F.interpolate(x, size=(hh, ww), mode="bilinear", align_corners=False)
+        disp = self.net(pixel_values=y).predicted_depth.unsqueeze(1)  # (B, 1, hh, ww)
+        return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+
+
+def build_depth_net(kind: str, channels: tuple[int, ...], path: str | None = None) -> nn.Module:
+    """The explicit registry of depth models: "unet" (ours, default) or "depth_anything_v2" (local weights)."""
+    if kind == "unet":
+        return DepthUNet(channels)
+    if kind == "depth_anything_v2":
+        return DepthAnythingV2(path or "")
+    raise ConfigError(f"unknown depth model {kind!r}; expected 'unet' or 'depth_anything_v2'")
