@@ -1,0 +1,239 @@
+"""A small motor-bus interface over python-can, and the explicit registry of motor protocols.
+
+A :class:`MotorProtocol` turns intentions (command, enable, disable, zero) into CAN payloads and parses
+replies; :class:`MotorBus` sends them to named motors on one ``can.BusABC`` and collects their feedback,
+routing replies by the motor's master (reply) id. Real adapters and the simulated motors
+(``nr3d_clients.sim.can_motors``) sit behind the same ``can.BusABC``, so one code path drives both.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import can
+
+from nr3d_clients.motors import mit
+from nr3d_serve.errors import ConfigError, MotorError, ProtocolError
+
+
+@dataclass(frozen=True)
+class MotorSpec:
+    """One motor on the bus: its joint name, command id, reply (master) id, MIT ranges and protocol name."""
+
+    name: str
+    can_id: int
+    master_id: int
+    p_max: float = 12.5
+    v_max: float = 30.0
+    t_max: float = 10.0
+    protocol: str = "damiao"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"motor name {self.name!r} is invalid: expected a non-empty string")
+        for k in ("can_id", "master_id"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 0x7FF:
+                raise ConfigError(
+                    f"motor {self.name!r}: {k}={v!r} is not a standard 11-bit CAN id (0..0x7FF)"
+                )
+        if self.can_id == 0 or self.can_id == mit.REGISTER_ID:
+            raise ConfigError(f"motor {self.name!r}: can_id={self.can_id:#x} is reserved (0 and 0x7FF)")
+        if self.master_id == self.can_id:
+            raise ConfigError(f"motor {self.name!r}: master_id {self.master_id:#x} must differ from can_id")
+        for k in ("p_max", "v_max", "t_max"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"motor {self.name!r}: {k}={v!r} is invalid: expected a finite number > 0")
+        if self.protocol not in PROTOCOLS:
+            raise ConfigError(
+                f"motor {self.name!r}: unknown protocol {self.protocol!r}; expected one of {sorted(PROTOCOLS)}"
+            )
+
+    @property
+    def limits(self) -> mit.MitLimits:
+        return mit.MitLimits(self.p_max, self.v_max, self.t_max)
+
+
+@dataclass(frozen=True)
+class MotorFeedback:
+    """What one reply told us: position (rad), velocity (rad/s), torque (N·m), status, temperatures."""
+
+    name: str
+    status: int | None
+    position: float
+    velocity: float
+    effort: float
+    temp_mos: float | None
+    temp_rotor: float | None
+    stamp_s: float
+
+    @property
+    def fault(self) -> bool:
+        return self.status in mit.FAULT_CODES
+
+    @property
+    def status_name(self) -> str:
+        return mit.status_name(self.status)
+
+
+class MotorProtocol(ABC):
+    """How one family of MIT-mode motors frames its messages. Commands go on ``spec.can_id``."""
+
+    name: str = ""
+    has_status = False  # whether replies carry an enabled/disabled/fault status
+
+    def command(self, spec: MotorSpec, cmd: mit.MitCommand) -> tuple[bytes, tuple[str, ...]]:
+        return mit.pack_command(cmd, spec.limits)
+
+    def enable(self, spec: MotorSpec) -> bytes:
+        return mit.ENABLE
+
+    def disable(self, spec: MotorSpec) -> bytes:
+        return mit.DISABLE
+
+    def set_zero(self, spec: MotorSpec) -> bytes:
+        return mit.SET_ZERO
+
+    def clear_error(self, spec: MotorSpec) -> bytes | None:
+        """A frame that clears a latched fault, or None where the protocol has none."""
+        return None
+
+    @abstractmethod
+    def parse_reply(self, spec: MotorSpec, data: bytes) -> mit.MotorReply:
+        """Decode a reply payload received on ``spec.master_id``; ProtocolError if it is not one."""
+
+
+class DamiaoProtocol(MotorProtocol):
+    """Damiao DM-J43xx and relatives in MIT mode: 8-byte replies with a status nibble."""
+
+    name = "damiao"
+    has_status = True
+
+    def clear_error(self, spec: MotorSpec) -> bytes | None:
+        return mit.CLEAR_ERROR
+
+    def parse_reply(self, spec: MotorSpec, data: bytes) -> mit.MotorReply:
+        return mit.unpack_damiao_reply(data, spec.limits)
+
+
+class CubeMarsProtocol(MotorProtocol):
+    """CubeMars AK series in MIT mode: 6-byte replies (id, position, velocity, torque), no status."""
+
+    name = "cubemars"
+
+    def parse_reply(self, spec: MotorSpec, data: bytes) -> mit.MotorReply:
+        return mit.unpack_cubemars_reply(data, spec.limits)
+
+
+# The explicit registry: a config names a protocol by one of these keys.
+PROTOCOLS: dict[str, MotorProtocol] = {"damiao": DamiaoProtocol(), "cubemars": CubeMarsProtocol()}
+
+
+def get_protocol(name: str) -> MotorProtocol:
+    try:
+        return PROTOCOLS[name]
+    except KeyError:
+        raise ConfigError(f"unknown motor protocol {name!r}; expected one of {sorted(PROTOCOLS)}") from None
+
+
+class MotorBus:
+    """Named MIT motors on one CAN bus: send frames, collect the replies.
+
+    Not thread-safe on its own: the bridge serialises access. Replies from other ids are ignored; a reply
+    that does not parse is counted in ``bad_replies`` (a look-alike protocol must not pass silently).
+    """
+
+    def __init__(self, bus: can.BusABC, motors: Sequence[MotorSpec]):
+        names = [m.name for m in motors]
+        if not motors or len(set(names)) != len(names):
+            raise ConfigError(f"motor names must be unique and non-empty, got {names}")
+        ids = [m.can_id for m in motors]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"motor can_ids must be unique, got {[hex(i) for i in ids]}")
+        self.bus = bus
+        self.motors = {m.name: m for m in motors}
+        self._by_master: dict[int, list[MotorSpec]] = {}
+        for m in motors:
+            self._by_master.setdefault(m.master_id, []).append(m)
+        self.bad_replies = 0
+        self.last_bad_reply = ""
+
+    def send(self, name: str, data: bytes) -> None:
+        spec = self.motors[name]
+        try:
+            self.bus.send(can.Message(arbitration_id=spec.can_id, data=data, is_extended_id=False))
+        except can.CanError as e:
+            raise MotorError(f"CAN send to motor {name!r} (id {spec.can_id:#x}) failed: {e}") from e
+
+    def command(self, name: str, cmd: mit.MitCommand) -> tuple[str, ...]:
+        """Send one MIT command; returns the fields the codec had to clamp to the motor's range."""
+        spec = self.motors[name]
+        data, clamped = get_protocol(spec.protocol).command(spec, cmd)
+        self.send(name, data)
+        return clamped
+
+    def special(self, name: str, what: str) -> bool:
+        """Send 'enable', 'disable', 'set_zero' or 'clear_error'; False when the protocol has no such frame."""
+        spec = self.motors[name]
+        data = getattr(get_protocol(spec.protocol), what)(spec)
+        if data is None:
+            return False
+        self.send(name, data)
+        return True
+
+    def _match(self, msg: can.Message) -> tuple[MotorSpec, mit.MotorReply] | None:
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return None
+        candidates = self._by_master.get(msg.arbitration_id)
+        if not candidates:
+            return None
+        for spec in candidates:
+            try:
+                reply = get_protocol(spec.protocol).parse_reply(spec, bytes(msg.data))
+            except ProtocolError as e:
+                self.bad_replies += 1
+                self.last_bad_reply = f"id {msg.arbitration_id:#x}: {e}"
+                return None
+            # Several motors may share one master id; Damiao's low nibble names the sender.
+            if len(candidates) == 1 or reply.motor_id == (
+                spec.can_id & (0xF if reply.status is not None else 0xFF)
+            ):
+                return spec, reply
+        return None
+
+    def _feedback(self, spec: MotorSpec, r: mit.MotorReply, stamp: float) -> MotorFeedback:
+        return MotorFeedback(spec.name, r.status, r.p, r.v, r.tau, r.temp_mos, r.temp_rotor, stamp)
+
+    def collect(self, names: Iterable[str], timeout_s: float) -> dict[str, MotorFeedback]:
+        """Read replies until every named motor has answered or ``timeout_s`` (wall time) passes.
+
+        Returns the latest feedback per motor that answered (others are absent). Replies from motors not in
+        ``names`` are kept too: they are real state.
+        """
+        waiting = set(names)
+        out: dict[str, MotorFeedback] = {}
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if not waiting and remaining > 0:
+                remaining = 0.0  # everything answered: just drain what is already queued
+            try:
+                msg = self.bus.recv(timeout=max(remaining, 0.0))
+            except can.CanError as e:
+                raise MotorError(f"CAN receive failed: {e}") from e
+            if msg is None:
+                return out
+            hit = self._match(msg)
+            if hit is not None:
+                spec, reply = hit
+                out[spec.name] = self._feedback(spec, reply, time.monotonic())
+                waiting.discard(spec.name)
+
+    def drain(self) -> dict[str, MotorFeedback]:
+        """Take whatever replies are queued, without waiting."""
+        return self.collect((), 0.0)

@@ -1,0 +1,252 @@
+"""Simulated MIT-mode Damiao motors on a python-can bus: the firmware half of the simulated arm.
+
+A :class:`SimMotorBank` listens on its own ``can.BusABC`` (a ``virtual`` bus in one process, or any real
+adapter) and answers every frame addressed to one of its motors at once, from a ``can.Notifier`` thread, like
+hardware does. The physics (MuJoCo, or a trivial integrator in tests) calls :meth:`SimMotorBank.torques` every
+substep to get the MIT-law torque and reports the resulting state with :meth:`update_measurement`.
+
+Modelled firmware behaviour (can-motors.md):
+- enable (FF..FC), disable (FD), set-zero (FE: the present position becomes 0), clear-error (FB);
+- the last command is kept while disabled and applied on enable (the "kick" hazard is real here too);
+- CAN timeout: enabled and no frame within ``can_timeout_s`` of *sim* time -> status D, torque off, latched;
+- torque clamped to min(T_MAX, torque_limit); faults (inject_fault) and silence (set_silent) as test hooks.
+Only python-can and numpy: no MuJoCo import, so the bank also runs against a real CAN adapter.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from nr3d_clients.motors import mit
+from nr3d_serve.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SimMotorConfig:
+    """One simulated motor: ids, MIT ranges, the physical torque limit (N·m) and CAN timeout (s; 0 = off)."""
+
+    name: str
+    can_id: int
+    master_id: int
+    p_max: float = 12.5
+    v_max: float = 30.0
+    t_max: float = 10.0
+    torque_limit: float = 1.0
+    can_timeout_s: float = 0.2
+    temp_mos: float = 35.0
+    temp_rotor: float = 32.0
+
+    def __post_init__(self) -> None:
+        for k in ("p_max", "v_max", "t_max", "torque_limit"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(
+                    f"sim motor {self.name!r}: {k}={v!r} is invalid: expected a finite number > 0"
+                )
+        if not (math.isfinite(self.can_timeout_s) and self.can_timeout_s >= 0):
+            raise ConfigError(
+                f"sim motor {self.name!r}: can_timeout_s={self.can_timeout_s!r} must be >= 0 (0 = off)"
+            )
+        if not (0 < self.can_id < 0x7FF and 0 <= self.master_id <= 0x7FF and self.master_id != self.can_id):
+            raise ConfigError(
+                f"sim motor {self.name!r}: bad ids can_id={self.can_id!r} master_id={self.master_id!r}"
+            )
+
+    @property
+    def limits(self) -> mit.MitLimits:
+        return mit.MitLimits(self.p_max, self.v_max, self.t_max)
+
+
+@dataclass
+class _Motor:
+    cfg: SimMotorConfig
+    status: int = mit.STATUS_DISABLED
+    cmd: mit.MitCommand = mit.ZERO_GAINS
+    last_rx_s: float = 0.0
+    offset: float = 0.0  # physics angle of the motor's zero
+    q: float = 0.0
+    qd: float = 0.0
+    tau: float = 0.0
+    silent: bool = False
+    frames: dict[str, int] = field(default_factory=lambda: {"command": 0, "enable": 0, "disable": 0})
+
+
+class SimMotorBank:
+    """A bank of simulated Damiao motors answering on ``bus``; ``clock`` returns sim time in seconds."""
+
+    def __init__(self, bus: can.BusABC, motors: Sequence[SimMotorConfig], clock: Callable[[], float]):
+        names = [m.name for m in motors]
+        if not motors or len(set(names)) != len(names) or len({m.can_id for m in motors}) != len(motors):
+            raise ConfigError(
+                f"sim motors need unique names and can_ids, got {[(m.name, m.can_id) for m in motors]}"
+            )
+        self.bus = bus
+        self.clock = clock
+        self.names = tuple(names)
+        self._motors = [_Motor(m) for m in motors]
+        self._by_id = {m.cfg.can_id: m for m in self._motors}
+        self._by_name = {m.cfg.name: m for m in self._motors}
+        self._lock = threading.Lock()
+        self._notifier: can.Notifier | None = None
+        self.errors: list[
+            str
+        ] = []  # what the firmware could not parse or send (visible to tests and sim logs)
+
+    # --- lifecycle ---------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._notifier is None:
+            # A plain callable listener: the Notifier calls it from its thread for every frame.
+            self._notifier = can.Notifier(self.bus, [self.on_message_received], timeout=0.05)
+
+    def stop(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._notifier = None
+
+    def __enter__(self) -> SimMotorBank:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- firmware: frames in, replies out ------------------------------------------------------------------
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """The firmware: act on one received frame and answer it at once."""
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        data = bytes(msg.data)
+        with self._lock:
+            if msg.arbitration_id == mit.REGISTER_ID:
+                reply = self._on_register(data)
+            else:
+                m = self._by_id.get(msg.arbitration_id)
+                reply = None if m is None or m.silent else self._on_frame(m, data)
+        if reply is not None:
+            try:
+                self.bus.send(reply)
+            except can.CanError as e:  # a real motor cannot report this either; keep it for the tests
+                self.errors.append(f"reply send failed: {e}")
+
+    def _on_frame(self, m: _Motor, data: bytes) -> can.Message | None:
+        now = self.clock()
+        kind = mit.special_kind(data)
+        faulted = m.status in mit.FAULT_CODES
+        if kind == "enable":
+            m.frames["enable"] += 1
+            if not faulted:  # a latched fault must be cleared first
+                m.status = mit.STATUS_ENABLED
+        elif kind == "disable":
+            m.frames["disable"] += 1
+            if not faulted:
+                m.status = mit.STATUS_DISABLED
+        elif kind == "set_zero":
+            m.offset = m.q
+        elif kind == "clear_error":
+            m.status = mit.STATUS_DISABLED
+        elif len(data) == 8:
+            m.frames["command"] += 1
+            m.cmd = mit.unpack_command(data, m.cfg.limits)
+        else:
+            self.errors.append(f"motor {m.cfg.name!r}: ignored {len(data)}-byte frame {data.hex()}")
+            return None
+        m.last_rx_s = now
+        return self._reply(m)
+
+    def _on_register(self, data: bytes) -> can.Message | None:
+        if len(data) < 3 or data[2] != mit.OP_REFRESH:
+            return None  # register reads/writes are not modelled
+        m = self._by_id.get(data[0] | (data[1] << 8))
+        if m is None or m.silent:
+            return None
+        return self._reply(m)
+
+    def _reply(self, m: _Motor) -> can.Message:
+        r = mit.MotorReply(
+            m.cfg.can_id, m.status, m.q - m.offset, m.qd, m.tau, m.cfg.temp_mos, m.cfg.temp_rotor
+        )
+        return can.Message(
+            arbitration_id=m.cfg.master_id, data=mit.pack_damiao_reply(r, m.cfg.limits), is_extended_id=False
+        )
+
+    # --- physics side ----------------------------------------------------------------------------------
+
+    def torques(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """MIT-law torques (N·m) for physics angles ``q`` (rad) and rates ``qd`` (rad/s), in motor order.
+
+        tau = kp (p_des - p) + kd (v_des - v) + tau_ff with p = q - zero offset, when enabled; 0 when disabled,
+        faulted or CAN-timed-out; clamped to +-min(T_MAX, torque_limit).
+        """
+        q = np.asarray(q, dtype=np.float64).reshape(-1)  # (n_motors,)
+        qd = np.asarray(qd, dtype=np.float64).reshape(-1)  # (n_motors,)
+        if q.shape != (len(self._motors),) or qd.shape != q.shape:
+            raise ValueError(
+                f"expected {len(self._motors)} joint angles and rates, got {q.shape} and {qd.shape}"
+            )
+        out = np.zeros(len(self._motors))
+        now = self.clock()
+        with self._lock:
+            for i, m in enumerate(self._motors):
+                to = m.cfg.can_timeout_s
+                if m.status == mit.STATUS_ENABLED and to > 0 and now - m.last_rx_s > to:
+                    m.status = mit.STATUS_COMM_LOST
+                if m.status != mit.STATUS_ENABLED:
+                    continue
+                c = m.cmd
+                tau = c.kp * (c.p - (q[i] - m.offset)) + c.kd * (c.v - qd[i]) + c.tau
+                lim = min(m.cfg.t_max, m.cfg.torque_limit)
+                out[i] = min(max(tau, -lim), lim)
+        return out
+
+    def update_measurement(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        """The physics' state after a substep: what the encoders and current sensors will report."""
+        q, qd, tau = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (q, qd, tau))
+        with self._lock:
+            for i, m in enumerate(self._motors):
+                m.q, m.qd, m.tau = float(q[i]), float(qd[i]), float(tau[i])
+
+    # --- test hooks that model real faults -----------------------------------------------------------------
+
+    def inject_fault(self, name: str, status_code: int) -> None:
+        """Latch a firmware fault (e.g. ``mit.STATUS_OVER_CURRENT``): torque off, reported in every reply."""
+        if status_code not in mit.FAULT_CODES:
+            raise ValueError(
+                f"status 0x{status_code:X} is not a fault code; expected one of {sorted(mit.FAULT_CODES)}"
+            )
+        with self._lock:
+            self._motor(name).status = status_code
+
+    def set_silent(self, name: str, silent: bool = True) -> None:
+        """Make a motor ignore the bus entirely (unplugged, wrong id, or a look-alike protocol)."""
+        with self._lock:
+            self._motor(name).silent = silent
+
+    def status(self, name: str) -> int:
+        with self._lock:
+            return self._motor(name).status
+
+    def last_command(self, name: str) -> mit.MitCommand:
+        with self._lock:
+            return self._motor(name).cmd
+
+    def frame_counts(self, name: str) -> dict[str, int]:
+        with self._lock:
+            return dict(self._motor(name).frames)
+
+    def zero_offset(self, name: str) -> float:
+        with self._lock:
+            return self._motor(name).offset
+
+    def _motor(self, name: str) -> _Motor:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"no simulated motor {name!r}; have {list(self._by_name)}") from None

@@ -1,0 +1,145 @@
+"""MIT codec against frames packed by hand from the documented layout (can-motors.md)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from nr3d_clients.motors import mit
+from nr3d_clients.motors.base import PROTOCOLS, MotorSpec, get_protocol
+
+from nr3d_serve.errors import ConfigError, ProtocolError, SafetyError
+
+LIM = mit.MitLimits(p_max=12.5, v_max=30.0, t_max=10.0)
+
+
+def _u(x: float, lo: float, hi: float, bits: int) -> int:
+    # The documented map, written independently: (x - min) * (2^bits - 1) / (max - min), truncated.
+    return math.floor((x - lo) * (2**bits - 1) / (hi - lo))
+
+
+def _hand_command(p: float, v: float, kp: float, kd: float, t: float) -> bytes:
+    # Big-endian bit fields p16 | v12 | kp12 | kd12 | t12 laid end to end in one 64-bit word.
+    word = (
+        (_u(p, -12.5, 12.5, 16) << 48)
+        | (_u(v, -30, 30, 12) << 36)
+        | (_u(kp, 0, 500, 12) << 24)
+        | (_u(kd, 0, 5, 12) << 12)
+        | _u(t, -10, 10, 12)
+    )
+    return word.to_bytes(8, "big")
+
+
+def test_zero_position_maps_to_0x7fff_and_zero_gain_frame_bytes():
+    data, clamped = mit.pack_command(mit.ZERO_GAINS, LIM)
+    # p = 0 -> 12.5 * 65535 / 25 = 32767.5 -> 0x7FFF; v = 0 -> 0x7FF; kp = kd = 0; t = 0 -> 0x7FF.
+    assert data == bytes.fromhex("7FFF7FF0000007FF")
+    assert clamped == ()
+
+
+@pytest.mark.parametrize(
+    "cmd, expected_hex",
+    [
+        (mit.MitCommand(12.5, -30.0, 500.0, 5.0, -10.0), "FFFF000FFFFFF000"),
+        # p=1 -> floor(13.5 * 65535 / 25) = 35388 = 0x8A3C, v=2 -> 0x888, kp=10 -> 0x051, kd=0.2 -> 0x0A3, t=0.5 -> 0x865
+        (mit.MitCommand(1.0, 2.0, 10.0, 0.2, 0.5), "8A3C8880510A3865"),
+    ],
+)
+def test_command_matches_hand_packed_bytes(cmd, expected_hex):
+    data, _ = mit.pack_command(cmd, LIM)
+    assert data == bytes.fromhex(expected_hex)
+    assert data == _hand_command(cmd.p, cmd.v, cmd.kp, cmd.kd, cmd.tau)
+
+
+@pytest.mark.parametrize("p", [-12.3, -3.0, -0.01, 0.0, 0.4, 2.2, 11.9])
+def test_command_round_trip_within_one_quantum(p):
+    cmd = mit.MitCommand(p=p, v=-4.2, kp=7.5, kd=0.15, tau=-0.33)
+    back = mit.unpack_command(mit.pack_command(cmd, LIM)[0], LIM)
+    assert abs(back.p - p) <= 25 / 65535
+    assert abs(back.v + 4.2) <= 60 / 4095
+    assert abs(back.kp - 7.5) <= 500 / 4095
+    assert abs(back.kd - 0.15) <= 5 / 4095
+    assert abs(back.tau + 0.33) <= 20 / 4095
+
+
+def test_out_of_range_values_are_clamped_and_reported_never_wrapped():
+    data, clamped = mit.pack_command(mit.MitCommand(p=13.0, v=-99.0, kp=600.0, kd=0.1, tau=0.0), LIM)
+    assert set(clamped) == {"p", "v", "kp"}
+    back = mit.unpack_command(data, LIM)
+    assert back.p == pytest.approx(12.5)  # wrapping would have given about -12.5
+    assert back.v == pytest.approx(-30.0)
+    assert back.kp == pytest.approx(500.0)
+    data, clamped = mit.pack_command(mit.MitCommand(p=-100.0), LIM)
+    assert clamped == ("p",) and data[:2] == b"\x00\x00"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_command_values_are_refused(bad):
+    with pytest.raises(SafetyError, match="finite"):
+        mit.pack_command(mit.MitCommand(p=0.0, kp=bad), LIM)
+
+
+def test_special_frames_are_seven_ff_then_opcode():
+    assert bytes.fromhex("FFFFFFFFFFFFFFFC") == mit.ENABLE
+    assert bytes.fromhex("FFFFFFFFFFFFFFFD") == mit.DISABLE
+    assert bytes.fromhex("FFFFFFFFFFFFFFFE") == mit.SET_ZERO
+    assert [mit.special_kind(f) for f in (mit.ENABLE, mit.DISABLE, mit.SET_ZERO)] == [
+        "enable",
+        "disable",
+        "set_zero",
+    ]
+    assert mit.special_kind(mit.pack_command(mit.ZERO_GAINS, LIM)[0]) is None
+    with pytest.raises(ProtocolError, match="enable"):
+        mit.unpack_command(mit.ENABLE, LIM)
+
+
+def test_damiao_reply_decodes_hand_packed_frame():
+    # status 1 (enabled), motor id 3; pos 0x8A3D (~1.0 rad), vel 0x888 (~2.0 rad/s), torque 0x865 (~0.5 N·m)
+    frame = bytes([0x13, 0x8A, 0x3D, 0x88, 0x88, 0x65, 40, 33])
+    r = mit.unpack_damiao_reply(frame, LIM)
+    assert (r.status, r.motor_id) == (mit.STATUS_ENABLED, 3)
+    assert r.p == pytest.approx(1.0, abs=25 / 65535)
+    assert r.v == pytest.approx(2.0, abs=60 / 4095)
+    assert r.tau == pytest.approx(0.5, abs=20 / 4095)
+    assert (r.temp_mos, r.temp_rotor) == (40.0, 33.0)
+
+
+def test_damiao_reply_pack_is_the_inverse_and_reports_faults():
+    frame = mit.pack_damiao_reply(
+        mit.MotorReply(5, mit.STATUS_OVER_CURRENT, -0.7, 0.0, -1.2, 51.0, 44.0), LIM
+    )
+    assert frame[0] == 0xA5  # status A in the high nibble, id 5 in the low one
+    r = mit.unpack_damiao_reply(frame, LIM)
+    assert r.status in mit.FAULT_CODES and mit.status_name(r.status) == "over-current"
+    assert r.p == pytest.approx(-0.7, abs=25 / 65535) and r.tau == pytest.approx(-1.2, abs=20 / 4095)
+    # A position beyond the range saturates in the reply rather than wrapping.
+    sat = mit.unpack_damiao_reply(mit.pack_damiao_reply(mit.MotorReply(1, 1, 20.0, 0.0, 0.0), LIM), LIM)
+    assert sat.p == pytest.approx(12.5)
+
+
+def test_cubemars_reply_is_six_bytes_without_status():
+    frame = bytes([0x02, 0x8A, 0x3D, 0x88, 0x88, 0x65])
+    r = mit.unpack_cubemars_reply(frame, LIM)
+    assert r.motor_id == 2 and r.status is None
+    assert r.p == pytest.approx(1.0, abs=25 / 65535)
+    assert mit.pack_cubemars_reply(r, LIM) == frame
+
+
+@pytest.mark.parametrize("n", [0, 5, 7, 9])
+def test_wrong_length_replies_are_refused_with_the_length(n):
+    with pytest.raises(ProtocolError, match=f"got {n}"):
+        mit.unpack_damiao_reply(bytes(n), LIM)
+
+
+def test_protocol_registry_is_explicit_and_motor_specs_validate():
+    assert sorted(PROTOCOLS) == ["cubemars", "damiao"]
+    with pytest.raises(ConfigError, match="'canopen'"):
+        get_protocol("canopen")
+    with pytest.raises(ConfigError, match="'odrive'"):
+        MotorSpec("elbow", 3, 0x13, protocol="odrive")
+    with pytest.raises(ConfigError, match="nan"):
+        MotorSpec("elbow", 3, 0x13, p_max=math.nan)
+    with pytest.raises(ConfigError, match="master_id"):
+        MotorSpec("elbow", 3, 3)
+    with pytest.raises(SafetyError, match="-1"):
+        mit.MitLimits(t_max=-1)
