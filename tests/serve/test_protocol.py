@@ -1,0 +1,150 @@
+"""Wire protocol v1: every message kind round-trips; malformed bytes are refused with the reason."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from nr3d_serve.errors import ProtocolError
+from nr3d_serve.protocol import (
+    EncodedImage,
+    ErrorMessage,
+    FrameMessage,
+    JointsMessage,
+    decode_actions,
+    decode_error,
+    decode_frame,
+    decode_joints,
+    encode_actions,
+    encode_error,
+    encode_frame,
+    encode_joints,
+    message_kind,
+)
+from nr3d_serve.spec import ActionChunk
+
+
+def _frame() -> FrameMessage:
+    k = np.array([[100.0, 0, 16], [0, 100.0, 12], [0, 0, 1]], np.float32)
+    return FrameMessage(
+        robot_id="arm1",
+        seq=42,
+        stamp_ns=1_700_000_000_000_000_000,
+        images=[
+            EncodedImage("front", "jpeg", b"\xff\xd8\xffjpegdata"),
+            EncodedImage("wrist", "rgb8", bytes(2 * 3 * 3), 2, 3),
+        ],
+        state=np.array([0.1, -0.2, 0.3], np.float32),
+        intrinsics={"front": k},
+        meta={"task": "pick"},
+    )
+
+
+def test_frame_round_trip() -> None:
+    f = _frame()
+    g = decode_frame(encode_frame(f))
+    assert (g.robot_id, g.seq, g.stamp_ns, g.meta) == (f.robot_id, f.seq, f.stamp_ns, f.meta)
+    assert [(i.camera, i.encoding, i.data, i.height, i.width) for i in g.images] == [
+        (i.camera, i.encoding, i.data, i.height, i.width) for i in f.images
+    ]
+    np.testing.assert_array_equal(g.state, f.state)
+    np.testing.assert_array_equal(g.intrinsics["front"], f.intrinsics["front"])
+    assert message_kind(encode_frame(f)) == "frame"
+
+
+def test_actions_error_joints_round_trip() -> None:
+    a = np.arange(12, dtype=np.float32).reshape(4, 3) / 7
+    chunk = ActionChunk(a, ("x", "y", "z"), seq=5, frame_stamp_ns=9, model_id="m", timing_ms={"total": 1.5})
+    got, header = decode_actions(encode_actions(chunk, robot_id="arm1"))
+    np.testing.assert_array_equal(got.actions, a)
+    assert (got.names, got.seq, got.frame_stamp_ns, got.model_id, got.timing_ms) == (
+        ("x", "y", "z"),
+        5,
+        9,
+        "m",
+        {"total": 1.5},
+    )
+    assert header["robot_id"] == "arm1" and header["sent_stamp_ns"] > 0
+    e = decode_error(encode_error(ErrorMessage("stale", "too old", seq=3, robot_id="arm1")))
+    assert (e.code, e.message, e.seq, e.robot_id) == ("stale", "too old", 3, "arm1")
+    j = JointsMessage("arm1", 7, ("a", "b"), np.array([0.5, 1.0]), velocities=np.array([0.0, -1.0]), seq=2)
+    k = decode_joints(encode_joints(j))
+    assert k.names == ("a", "b") and k.seq == 2 and k.efforts is None
+    np.testing.assert_array_equal(k.velocities, [0.0, -1.0])
+
+
+def test_decode_actions_of_an_error_message_raises_with_its_text() -> None:
+    with pytest.raises(ProtocolError, match=r"bad_request.*no camera"):
+        decode_actions(encode_error(ErrorMessage("bad_request", "no camera")))
+
+
+def _raw(
+    header: dict, payload: bytes = b"", kind: int = 1, version: int = 1, magic: bytes = b"NR3D"
+) -> bytes:
+    h = json.dumps(header).encode()
+    return struct.pack("<4sBBHI", magic, version, kind, 0, len(h)) + h + payload
+
+
+GOOD_HEADER = {
+    "robot_id": "r",
+    "seq": 1,
+    "stamp_ns": 1,
+    "state": [0.0],
+    "images": [{"camera": "front", "encoding": "jpeg", "blob": 0}],
+    "blobs": [{"offset": 0, "length": 3}],
+}
+
+
+@pytest.mark.parametrize(
+    ("buf", "match"),
+    [
+        (b"", "too short"),
+        (b"XXXX" + bytes(8), "bad magic"),
+        (_raw(GOOD_HEADER, b"abc", version=9), "version 9"),
+        (_raw(GOOD_HEADER, b"abc", kind=77), "unknown message kind 77"),
+        (struct.pack("<4sBBHI", b"NR3D", 1, 1, 0, 1000) + b"{}", "header length 1000"),
+        (struct.pack("<4sBBHI", b"NR3D", 1, 1, 0, 4) + b"{{{{", "not UTF-8 JSON"),
+        (_raw(dict(GOOD_HEADER, blobs=[{"offset": 0, "length": 99}]), b"abc"), "outside"),
+        (_raw(dict(GOOD_HEADER, state=[float("nan")]), b"abc"), "NaN"),
+        (_raw(dict(GOOD_HEADER, state="zero"), b"abc"), "list of numbers"),
+        (_raw(dict(GOOD_HEADER, images=[]), b"abc"), "non-empty 'images'"),
+        (
+            _raw(dict(GOOD_HEADER, images=[{"camera": "f", "encoding": "gif", "blob": 0}]), b"abc"),
+            "unknown encoding",
+        ),
+        (_raw(dict(GOOD_HEADER, images=[{"camera": "f", "encoding": "jpeg", "blob": 5}]), b"abc"), "blob 5"),
+        (
+            _raw(
+                dict(
+                    GOOD_HEADER,
+                    images=[{"camera": "f", "encoding": "rgb8", "blob": 0, "height": 2, "width": 2}],
+                ),
+                b"abc",
+            ),
+            "rgb8 needs",
+        ),
+        (_raw(dict(GOOD_HEADER, seq="1"), b"abc"), "seq must be an integer"),
+        (_raw(dict(GOOD_HEADER, intrinsics={"f": [1, 2, 3]}), b"abc"), "9 numbers"),
+        (_raw(GOOD_HEADER, b"abc", kind=2), "expected a frame message"),
+    ],
+)
+def test_malformed_frames_are_refused_with_the_reason(buf: bytes, match: str) -> None:
+    with pytest.raises(ProtocolError, match=match):
+        decode_frame(buf)
+
+
+def test_encoder_refuses_non_finite_state() -> None:
+    f = _frame()
+    f.state = np.array([np.inf], np.float32)
+    with pytest.raises(ProtocolError, match="NaN or infinite"):
+        encode_frame(f)
+
+
+def test_actions_with_wrong_payload_length_are_refused() -> None:
+    chunk = ActionChunk(np.zeros((2, 2), np.float32), ("a", "b"))
+    buf = bytearray(encode_actions(chunk))
+    with pytest.raises(ProtocolError, match="outside the 12-byte payload"):
+        decode_actions(bytes(buf[:-4]))

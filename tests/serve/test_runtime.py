@@ -1,0 +1,237 @@
+"""The ONNX runtime in-process: image decoding and its limits, resizing with intrinsics, batching, noise."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from contract_model import build_contract_model, reference_actions
+
+from nr3d_serve.errors import CheckpointError, ConfigError, InputError
+from nr3d_serve.protocol import FrameMessage
+from nr3d_serve.runtime import OnnxPolicy, decode_image, encode_image, image_header_size
+from nr3d_serve.settings import DEFAULT_MODEL, Settings, load_settings
+from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
+
+CAMS = ("front", "wrist")
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A tiny PNG whose IHDR claims width x height (a decompression bomb's header)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    return (
+        b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + chunk + struct.pack(">I", zlib.crc32(chunk)) + b"IEND"
+    )
+
+
+def rgb(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+@pytest.fixture(scope="module")
+def policy(models: dict[str, Path]) -> Iterator[OnnxPolicy]:
+    p = OnnxPolicy(models["act"], threads=1, max_batch=8, batch_window_ms=2.0)
+    yield p
+    p.close()
+
+
+def test_image_headers_are_read_without_decoding() -> None:
+    im = rgb(0, 30, 50)
+    for enc in ("jpeg", "png"):
+        data = encode_image(im, "c", enc).data
+        assert image_header_size(data, enc) == (30, 50)
+    assert image_header_size(png_claiming(50000, 50000), "png") == (50000, 50000)
+
+
+@pytest.mark.parametrize(
+    ("data", "encoding", "match"),
+    [
+        (b"hello, world", None, "not a JPEG or PNG"),
+        (png_claiming(50000, 50000), None, "50000x50000 pixels, over the limit"),
+        (b"\xff\xd8\xff\xe0\x00\x10JFIF", None, "truncated"),
+        (b"\x89PNG\r\n\x1a\n", None, "truncated"),
+        (bytes(10), "rgb8", "rgb8 needs a positive height"),
+    ],
+)
+def test_bad_images_are_refused_with_the_reason(data: bytes, encoding: str | None, match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        decode_image(data, encoding, 4096 * 4096)
+
+
+def test_truncated_jpeg_is_refused_not_grey_filled() -> None:
+    data = encode_image(rgb(1), "c", "jpeg").data
+    with pytest.raises(InputError, match="truncated"):
+        decode_image(data[: len(data) // 2], "jpeg", 10**7)
+    assert decode_image(data, "jpeg", 10**7).shape == (48, 64, 3)
+
+
+def test_png_decodes_exactly_as_rgb() -> None:
+    im = rgb(2)
+    np.testing.assert_array_equal(decode_image(encode_image(im, "c", "png").data, "png", 10**7), im)
+
+
+def test_answer_uses_resized_images_and_scaled_intrinsics(
+    policy: OnnxPolicy, models: dict[str, Path]
+) -> None:
+    # images sent at 48x64, the model reads 32x32: intrinsics must be scaled by (32/64, 32/48)
+    ims = {c: rgb(i) for i, c in enumerate(CAMS)}
+    k = {c: intrinsics_from_fov(48, 64, 55.0) for c in CAMS}
+    chunk = policy.infer(Observation(ims, np.arange(6.0), k, seq=11))
+    assert chunk.seq == 11 and chunk.actions.shape == (4, 6) and chunk.names[0] == "shoulder_pan.pos"
+    assert set(chunk.timing_ms) == {"decode", "queue", "inference", "total"}
+    small = np.stack([cv2.resize(ims[c], (32, 32), interpolation=cv2.INTER_AREA) for c in CAMS])
+    ks = np.stack([scale_intrinsics(k[c], 32 / 64, 32 / 48) for c in CAMS])
+    want = reference_actions(small, ks, np.arange(6.0, dtype=np.float32), models["act"])
+    np.testing.assert_allclose(chunk.actions, want, rtol=1e-5, atol=1e-5)
+    unscaled = reference_actions(
+        small, np.stack([k[c] for c in CAMS]), np.arange(6.0, dtype=np.float32), models["act"]
+    )
+    assert not np.allclose(chunk.actions, unscaled, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda o: o.images.pop("wrist"), r"missing \['wrist'\]"),
+        (lambda o: o.images.update(top=rgb(3)), r"unknown \['top'\]"),
+        (lambda o: setattr(o, "state", np.zeros(5)), "state has 5 values, the policy expects 6"),
+        (lambda o: setattr(o, "state", np.array([np.nan] * 6)), "NaN or infinite"),
+        (
+            lambda o: o.intrinsics["front"].__setitem__((0, 0), -5.0),
+            "focal lengths must be positive, got fx=-5.0",
+        ),
+        (lambda o: o.intrinsics["front"].__setitem__((1, 2), np.inf), "NaN or infinite"),
+        (lambda o: setattr(o, "intrinsics", None), "intrinsics for camera 'front' are required"),
+        (lambda o: o.images.__setitem__("front", np.zeros((8, 8), np.uint8)), "must be uint8 \\(H, W, 3\\)"),
+    ],
+)
+def test_unusable_observations_are_refused_with_the_reason(policy: OnnxPolicy, change, match: str) -> None:
+    obs = Observation(
+        {c: rgb(i) for i, c in enumerate(CAMS)},
+        np.zeros(6),
+        {c: intrinsics_from_fov(48, 64, 60) for c in CAMS},
+    )
+    change(obs)
+    with pytest.raises(InputError, match=match):
+        policy.infer(obs)
+
+
+def test_concurrent_requests_are_batched_and_match_single_answers(models: dict[str, Path]) -> None:
+    sizes: list[int] = []
+    pol = OnnxPolicy(
+        models["trunk"], threads=1, max_batch=8, batch_window_ms=2.0, on_batch=lambda n, ms: sizes.append(n)
+    )
+    try:
+        obs = [
+            Observation(
+                {c: rgb(10 * i + j, 64, 64) for j, c in enumerate(CAMS)}, np.full(6, float(i)), None, seq=i
+            )
+            for i in range(16)
+        ]
+        for o in obs:
+            o.intrinsics = {c: intrinsics_from_fov(64, 64, 60) for c in CAMS}
+        single = [pol.infer(o).actions for o in obs]
+        assert max(sizes) == 1  # one caller at a time: never batched, never waits for a window
+        with ThreadPoolExecutor(16) as ex:
+            together = list(ex.map(pol.infer, obs))
+        assert max(sizes) > 1
+        for o, s, t in zip(obs, single, together, strict=True):
+            assert t.seq == o.seq
+            np.testing.assert_allclose(t.actions, s, rtol=1e-5, atol=1e-5)
+    finally:
+        pol.close()
+
+
+def test_diffusion_noise_is_drawn_seeded_and_reset_restarts_it(models: dict[str, Path]) -> None:
+    pol = OnnxPolicy(models["diffusion"], threads=1, seed=7)
+    try:
+        obs = Observation(
+            {c: rgb(i) for i, c in enumerate(CAMS)},
+            np.zeros(6),
+            {c: intrinsics_from_fov(48, 64, 60) for c in CAMS},
+        )
+        a, b = pol.infer(obs).actions, pol.infer(obs).actions
+        assert not np.allclose(a, b)  # fresh x_T each call
+        pol.reset()
+        np.testing.assert_array_equal(pol.infer(obs).actions, a)
+    finally:
+        pol.close()
+
+
+def test_default_intrinsics_from_metadata_and_implicit_models(
+    tmp_path: Path, models: dict[str, Path]
+) -> None:
+    k = intrinsics_from_fov(32, 32, 70.0)
+    path = build_contract_model(tmp_path / "d.onnx", default_intrinsics={c: k.tolist() for c in CAMS})
+    obs = Observation({c: rgb(i, 32, 32) for i, c in enumerate(CAMS)}, np.zeros(6))
+    with OnnxPolicyCtx(path) as pol:
+        want = reference_actions(
+            np.stack(list(obs.images.values())), np.stack([k, k]), np.zeros(6, np.float32), path
+        )
+        np.testing.assert_allclose(pol.infer(obs).actions, want, rtol=1e-5, atol=1e-5)
+    with OnnxPolicyCtx(models["implicit"]) as pol:
+        assert pol.infer(obs).actions.shape == (4, 6)  # no intrinsics needed
+
+
+def test_rgb8_frames_are_served(policy: OnnxPolicy) -> None:
+    ims = [encode_image(rgb(i, 32, 32), c, "rgb8") for i, c in enumerate(CAMS)]
+    k = {c: intrinsics_from_fov(32, 32, 60) for c in CAMS}
+    chunk = policy.infer_frame(FrameMessage("r", 3, 0, ims, np.zeros(6, np.float32), k))
+    direct = policy.infer(Observation({c: rgb(i, 32, 32) for i, c in enumerate(CAMS)}, np.zeros(6), k))
+    np.testing.assert_allclose(chunk.actions, direct.actions, rtol=1e-6)
+
+
+def test_foreign_or_broken_models_are_refused(tmp_path: Path, models: dict[str, Path]) -> None:
+    m = onnx.load(str(models["act"]))
+    del m.metadata_props[:]
+    onnx.save(m, str(tmp_path / "foreign.onnx"))
+    with pytest.raises(CheckpointError, match="not an nr3d policy"):
+        OnnxPolicy(tmp_path / "foreign.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not onnx at all")
+    with pytest.raises(CheckpointError, match="cannot load"):
+        OnnxPolicy(tmp_path / "junk.onnx")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        OnnxPolicy(tmp_path / "missing.onnx")
+
+
+def test_settings_are_validated_with_the_variable_named(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("NR3D_MAX_BATCH", "0")
+    monkeypatch.setenv("NR3D_ZENOH_CONNECT", "tcp/127.0.0.1:7447, nonsense")
+    with pytest.raises(ConfigError) as e:
+        load_settings()
+    assert "NR3D_MAX_BATCH" in str(e.value) and "'nonsense'" in str(e.value)
+    monkeypatch.delenv("NR3D_MAX_BATCH")
+    monkeypatch.setenv("NR3D_ZENOH_CONNECT", "tcp/127.0.0.1:7447,tcp/127.0.0.1:7448")
+    monkeypatch.setenv("NR3D_ROBOTS", "arm1, arm2")
+    s = load_settings()
+    assert s.zenoh_connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"] and s.robots == ["arm1", "arm2"]
+    assert not s.zenoh_multicast
+    with pytest.raises(ConfigError, match="NR3D_MODEL"):
+        load_settings(model=str(tmp_path / "nope.onnx"))
+    monkeypatch.delenv("NR3D_MODEL", raising=False)
+    if DEFAULT_MODEL.is_file():
+        assert Settings().model_path() == DEFAULT_MODEL
+    else:
+        with pytest.raises(ConfigError, match="set NR3D_MODEL"):
+            Settings().model_path()
+
+
+class OnnxPolicyCtx:
+    def __init__(self, path: Path) -> None:
+        self.pol = OnnxPolicy(path, threads=1)
+
+    def __enter__(self) -> OnnxPolicy:
+        return self.pol
+
+    def __exit__(self, *exc: object) -> None:
+        self.pol.close()
