@@ -1,0 +1,674 @@
+"""The CAN bridge: joint targets in, MIT commands out, measured joint state back, with safety always on.
+
+:class:`Bridge` is the library (one ``tick`` per control cycle, driven by whoever owns the loop: the CLI, the
+simulator, a test); :class:`BridgeNode` wires it to Zenoh (``nr3d/<robot>/target`` and ``.../estop`` in,
+``.../state`` out); ``nr3d-bridge`` is the thin CLI over both.
+
+Modes: ``idle`` (not started) -> ``start()`` -> ``holding`` <-> ``tracking`` -> (watchdog) ``disabled``;
+``estopped`` and ``fault`` are latched until :meth:`Bridge.reset`. Every tick, in order (docs/bridge.md):
+watchdog on the target's age, clamp to the joint range, limit the step from the last commanded position
+(``max_step`` and ``max_velocity * dt``), send, collect replies, check status / silence / runaway speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from nr3d_clients.arm_config import (
+    BridgeConfig,
+    JointLimits,
+    MotorGains,
+    SafetyConfig,
+    bridge_config_to_dict,
+    koch_bridge_config,
+    koch_sim_motor_configs,
+    load_bridge_config,
+)
+from nr3d_clients.motors import mit
+from nr3d_clients.motors.base import MotorBus, MotorFeedback, get_protocol
+from nr3d_serve import protocol
+from nr3d_serve.errors import ConfigError, MotorError, Nr3dError, ProtocolError, SafetyError
+
+log = logging.getLogger("nr3d.bridge")
+
+LATCHED = ("estopped", "fault")
+ACTIVE = ("holding", "tracking")
+
+
+@dataclass(frozen=True)
+class JointState:
+    """The arm as last measured. Arrays are (n_joints,) in config order; ``status`` is each motor's status."""
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    velocities: np.ndarray
+    efforts: np.ndarray
+    status: tuple[str, ...]
+    mode: str
+    faults: tuple[str, ...]
+    commanded: np.ndarray | None
+    stamp_s: float
+
+    @property
+    def ok(self) -> bool:
+        return not self.faults and self.mode not in LATCHED
+
+    @property
+    def status_word(self) -> str:
+        """One string for the wire: the mode, then the latest fault if any."""
+        return f"{self.mode}: {self.faults[-1]}" if self.faults else self.mode
+
+    def to_message(self, robot_id: str, seq: int = 0) -> protocol.JointsMessage:
+        return protocol.JointsMessage(
+            robot_id=robot_id,
+            stamp_ns=protocol.now_ns(),
+            names=self.names,
+            positions=self.positions,
+            velocities=self.velocities,
+            efforts=self.efforts,
+            status=self.status_word,
+            seq=seq,
+        )
+
+
+def open_bus(config: BridgeConfig) -> can.BusABC:
+    """Open the configured python-can adapter (never reading the user's ~/can.conf)."""
+    try:
+        return can.Bus(
+            interface=config.interface,
+            channel=config.channel,
+            bitrate=config.bitrate,
+            ignore_config=True,
+            **dict(config.bus_kwargs),
+        )
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
+        raise MotorError(
+            f"cannot open CAN interface {config.interface!r} channel {config.channel!r} "
+            f"at {config.bitrate} bit/s: {e}"
+        ) from e
+
+
+class Bridge:
+    """Drives the configured motors through one CAN bus. Thread-safe: ``set_target``/``estop`` may come from
+    other threads (Zenoh callbacks) while one thread calls ``tick``.
+
+    ``Bridge(config)`` opens the bus from ``config``; ``Bridge(bus, config)`` uses a bus you opened (and
+    leaves it open on ``close``). ``clock`` gives seconds; target stamps and ``now_s`` use the same clock.
+    """
+
+    def __init__(
+        self,
+        bus_or_config: can.BusABC | BridgeConfig,
+        config: BridgeConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        if isinstance(bus_or_config, BridgeConfig):
+            if config is not None and config != bus_or_config:
+                raise ConfigError(
+                    "Bridge(config, other_config): pass either a bus and a config, or one config"
+                )
+            config = bus_or_config
+            bus, self._owns_bus = open_bus(config), True
+        else:
+            if config is None:
+                raise ConfigError("Bridge(bus) needs a BridgeConfig as its second argument")
+            bus, self._owns_bus = bus_or_config, False
+        self.config = config
+        self.clock = clock
+        self.names = config.names
+        self._n = len(config.motors)
+        self._mb = MotorBus(bus, config.motors)
+        s = config.safety
+        self._lo = np.asarray(s.joint_limits.lower, dtype=np.float64)
+        self._hi = np.asarray(s.joint_limits.upper, dtype=np.float64)
+        self._kp = np.asarray(config.gains.kp, dtype=np.float64)
+        self._kd = np.asarray(config.gains.kd, dtype=np.float64)
+        self._lock = threading.RLock()
+        self._estop_requested = threading.Event()
+        self._mode = "idle"
+        self._faults: list[str] = []
+        self._fb: dict[str, MotorFeedback] = {}
+        self._missed = np.zeros(self._n, dtype=np.int64)
+        self._cmd: np.ndarray | None = None  # last commanded p_des (rad)
+        self._hold: np.ndarray | None = None  # where holding holds
+        self._target: np.ndarray | None = None
+        self._target_stamp = -math.inf
+        self._fresh_s = -math.inf  # when the watchdog was last fed (a target, or start)
+        self._last_tick: float | None = None
+        self.rejected_targets = 0
+        self.last_rejection = ""
+        self.limit_events = {"range": 0, "step": 0, "velocity": 0}
+
+    # --- public API --------------------------------------------------------------------------------------
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def state(self) -> JointState:
+        with self._lock:
+            fb = [self._fb.get(n) for n in self.names]
+
+            def arr(attr: str) -> np.ndarray:  # (n_joints,), NaN where a motor has never answered
+                return np.array([getattr(f, attr) if f else np.nan for f in fb], dtype=np.float64)
+
+            return JointState(
+                names=self.names,
+                positions=arr("position"),
+                velocities=arr("velocity"),
+                efforts=arr("effort"),
+                status=tuple(f.status_name if f else "no reply" for f in fb),
+                mode=self._mode,
+                faults=tuple(self._faults),
+                commanded=None if self._cmd is None else self._cmd.copy(),
+                stamp_s=self.clock(),
+            )
+
+    def start(self) -> JointState:
+        """Check every motor answers, read where the arm is, hold there, enable, hold again.
+
+        Raises MotorError naming every motor that does not answer or reports a fault, SafetyError when the arm
+        is measured outside its configured range (a wrong zero); nothing is enabled in either case.
+        """
+        with self._lock:
+            if self._mode in LATCHED:
+                raise SafetyError(f"bridge is {self._mode} ({'; '.join(self._faults)}); call reset() first")
+            self._mb.drain()
+            fb = self._probe_all()
+            silent = [n for n in self.names if n not in fb]
+            if silent:
+                raise MotorError(
+                    "no reply from motor(s) "
+                    + ", ".join(self._describe(n) for n in silent)
+                    + f" within {self.config.start_timeout_s} s: check power, wiring, termination, ids and protocol"
+                )
+            fb = self._clear_comm_lost(fb)
+            faulty = [f"{n!r} ({fb[n].status_name})" for n in self.names if fb[n].fault]
+            if faulty:
+                raise MotorError(
+                    f"motor fault at start: {', '.join(faulty)}; fix it, then clear or power-cycle"
+                )
+            q = np.array([fb[n].position for n in self.names])
+            margin = self.config.safety.start_margin
+            for i, n in enumerate(self.names):
+                if not self._lo[i] - margin <= q[i] <= self._hi[i] + margin:
+                    raise SafetyError(
+                        f"joint {n!r} measures {q[i]:.3f} rad, outside its range [{self._lo[i]}, {self._hi[i]}] "
+                        f"by more than start_margin={margin}: is the motor's zero set? (nothing was enabled)"
+                    )
+            self._arm_at(q, self.clock())
+            return self.state
+
+    def set_target(self, q: np.ndarray | Sequence[float], stamp_s: float | None = None) -> bool:
+        """Offer a joint target (rad, config order). Returns False (and counts it) when ignored as stale.
+
+        Raises SafetyError for garbage (wrong length, NaN/inf): it never reaches the motors.
+        """
+        try:
+            arr = np.asarray(q, dtype=np.float64).reshape(-1)  # (n_joints,)
+        except (TypeError, ValueError) as e:
+            raise SafetyError(f"target {q!r} is not a list of {self._n} numbers") from e
+        if arr.shape != (self._n,) or not np.all(np.isfinite(arr)):
+            raise SafetyError(
+                f"target {arr.tolist()!r} refused: expected {self._n} finite joint positions {self.names}"
+            )
+        now = self.clock()
+        stamp = now if stamp_s is None else min(float(stamp_s), now)
+        with self._lock:
+            reason = ""
+            if self._mode in LATCHED:
+                reason = f"bridge is {self._mode}"
+            elif now - stamp > self.config.safety.watchdog_hold_s:
+                reason = f"target is {now - stamp:.3f} s old (watchdog_hold_s={self.config.safety.watchdog_hold_s})"
+            elif stamp < self._target_stamp:
+                reason = "target is older than the current one (out of order)"
+            if reason:
+                self.rejected_targets += 1
+                self.last_rejection = reason
+                return False
+            self._target, self._target_stamp = arr, stamp
+            self._fresh_s = max(self._fresh_s, stamp)
+            return True
+
+    def tick(self, now_s: float | None = None) -> JointState:
+        """One control cycle (see the module docstring). Raises MotorError when a fault stops the arm."""
+        with self._lock:
+            now = self.clock() if now_s is None else float(now_s)
+            if self._mode == "idle":
+                raise MotorError("bridge not started: call start() first")
+            if self._estop_requested.is_set() and self._mode not in LATCHED:
+                self._estop_locked()
+            if self._mode in (*LATCHED, "disabled") and not self._rearm_if_fed(now):
+                self._probe_all(timeout_s=self.config.reply_timeout_s)  # keep the measured state live
+                self._last_tick = now
+                return self.state
+            p_des, v_des = self._safe_command(now)
+            self._last_tick = now
+            if self._mode == "disabled":  # the watchdog just released the motors
+                return self.state
+            try:
+                for i, n in enumerate(self.names):
+                    cmd = mit.MitCommand(p=float(p_des[i]), v=float(v_des[i]), kp=self._kp[i], kd=self._kd[i])
+                    self._mb.command(n, cmd)
+                fb = self._mb.collect(self.names, self.config.reply_timeout_s)
+            except MotorError as e:
+                self._stop(f"CAN bus error: {e}")
+                raise
+            self._fb.update(fb)
+            self._check(fb)
+            return self.state
+
+    def hold(self) -> None:
+        """Drop the current target and hold the measured position (the watchdog keeps running)."""
+        with self._lock:
+            self._target = None
+            if self._mode in ACTIVE:
+                self._enter_hold()
+
+    def estop(self) -> None:
+        """Zero-gain command then disable, on every motor; latched until :meth:`reset`. Safe from any thread."""
+        self._estop_requested.set()
+        with self._lock:
+            self._estop_locked()
+
+    def reset(self) -> JointState:
+        """Clear a latched e-stop or fault and run the start sequence again."""
+        with self._lock:
+            self._estop_requested.clear()
+            self._faults.clear()
+            self._mode = "idle"
+            self._target = None
+            return self.start()
+
+    def close(self) -> None:
+        """Release the motors (zero gains, disable) and close the bus if the bridge opened it."""
+        with self._lock:
+            if self._mode in ACTIVE:
+                self._release_all()
+            self._mode = "closed" if self._mode not in LATCHED else self._mode
+            if self._owns_bus:
+                self._mb.bus.shutdown()
+
+    def __enter__(self) -> Bridge:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- internals ---------------------------------------------------------------------------------------
+
+    def _describe(self, name: str) -> str:
+        m = self._mb.motors[name]
+        return f"{name!r} (can_id {m.can_id:#x}, reply id {m.master_id:#x}, protocol {m.protocol})"
+
+    def _probe_all(self, timeout_s: float | None = None) -> dict[str, MotorFeedback]:
+        """Zero-gain commands (no torque, whatever the motor's state) to every motor; latest replies by name."""
+        total = self.config.start_timeout_s if timeout_s is None else timeout_s
+        out: dict[str, MotorFeedback] = {}
+        tries = 3 if timeout_s is None else 1
+        for _ in range(tries):
+            missing = [n for n in self.names if n not in out]
+            if not missing:
+                break
+            try:
+                for n in missing:
+                    self._mb.command(n, mit.ZERO_GAINS)
+                out.update(self._mb.collect(missing, total / tries))
+            except MotorError as e:
+                self._faults.append(str(e))
+                break
+        self._fb.update(out)
+        return out
+
+    def _clear_comm_lost(self, fb: dict[str, MotorFeedback]) -> dict[str, MotorFeedback]:
+        # Status D (CAN timeout) is left over from a previous session, not a hardware fault: clear and re-read.
+        lost = [n for n in self.names if fb[n].status == mit.STATUS_COMM_LOST]
+        for n in lost:
+            self._mb.special(n, "clear_error")
+        if lost:
+            self._mb.collect(lost, self.config.reply_timeout_s)
+            fb = {**fb, **self._probe_all()}
+        return fb
+
+    def _arm_at(self, q: np.ndarray, now: float) -> None:
+        """Hold-position command BEFORE enable (a motor re-runs its last command on enable: the "kick")."""
+        hold = [mit.MitCommand(p=float(q[i]), v=0.0, kp=self._kp[i], kd=self._kd[i]) for i in range(self._n)]
+        t = self.config.reply_timeout_s
+        for i, n in enumerate(self.names):
+            self._mb.command(n, hold[i])
+        self._mb.collect(self.names, t)
+        for n in self.names:
+            self._mb.special(n, "enable")
+        self._mb.collect(self.names, t)
+        for i, n in enumerate(self.names):
+            self._mb.command(n, hold[i])
+        fb = self._mb.collect(self.names, t)
+        self._fb.update(fb)
+        not_enabled = [
+            f"{n!r} ({fb[n].status_name if n in fb else 'no reply'})"
+            for n in self.names
+            if n not in fb
+            or (get_protocol(self._mb.motors[n].protocol).has_status and fb[n].status != mit.STATUS_ENABLED)
+        ]
+        if not_enabled:
+            self._release_all()
+            raise MotorError(f"motor(s) did not enable: {', '.join(not_enabled)}; all motors released")
+        self._cmd, self._hold = q.astype(np.float64).copy(), q.astype(np.float64).copy()
+        self._target, self._target_stamp = None, -math.inf
+        self._fresh_s, self._last_tick = now, now
+        self._missed[:] = 0
+        self._mode = "holding"
+
+    def _rearm_if_fed(self, now: float) -> bool:
+        """After a watchdog disable, a fresh target re-arms from the measured position (hold, enable)."""
+        if self._mode != "disabled" or self._target is None:
+            return False
+        if now - self._target_stamp > self.config.safety.watchdog_hold_s:
+            return False
+        target, stamp = self._target, self._target_stamp
+        fb = self._probe_all()
+        if any(n not in fb or fb[n].fault for n in self.names):
+            return False
+        self._arm_at(np.array([fb[n].position for n in self.names]), now)
+        self._target, self._target_stamp, self._fresh_s = target, stamp, stamp
+        log.info("fresh target after watchdog disable: re-armed at the measured position")
+        return True
+
+    def _measured(self) -> np.ndarray:
+        return np.array(
+            [self._fb[n].position if n in self._fb else self._cmd[i] for i, n in enumerate(self.names)]
+        )
+
+    def _enter_hold(self) -> None:
+        self._hold = self._measured()
+        self._mode = "holding"
+
+    def _safe_command(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Watchdog, range clamp, step and velocity limits -> (p_des, v_des), both (n_joints,)."""
+        s = self.config.safety
+        assert self._cmd is not None
+        age = now - self._fresh_s
+        if age > s.watchdog_disable_s:
+            self._release_all()
+            self._mode = "disabled"
+            log.warning("watchdog: no target for %.2f s, motors disabled", age)
+            return self._cmd, np.zeros(self._n)  # unused: callers see mode 'disabled' on the next tick
+        target_fresh = self._target is not None and now - self._target_stamp <= s.watchdog_hold_s
+        if not target_fresh:
+            if self._mode != "holding":
+                log.warning("watchdog: no fresh target for %.2f s, holding the measured position", age)
+                self._enter_hold()
+            assert self._hold is not None
+            self._cmd = self._hold.copy()
+            return self._cmd, np.zeros(self._n)
+        self._mode = "tracking"
+        goal = np.clip(self._target, self._lo, self._hi)
+        if np.any(goal != self._target):
+            self.limit_events["range"] += 1
+        dt = max(now - (self._last_tick if self._last_tick is not None else now), 0.0)
+        v_lim = s.max_velocity * dt
+        lim = min(s.max_step, v_lim)
+        delta = goal - self._cmd
+        if np.any(np.abs(delta) > lim):
+            self.limit_events["step" if s.max_step <= v_lim else "velocity"] += 1
+        step = np.clip(delta, -lim, lim)
+        self._cmd = self._cmd + step
+        v_des = step / dt if dt > 0 else np.zeros(self._n)
+        return self._cmd, np.clip(v_des, -s.max_velocity, s.max_velocity)
+
+    def _check(self, fb: dict[str, MotorFeedback]) -> None:
+        """Faults, silence and runaway speed stop the arm (latched) and raise MotorError."""
+        if self._mode not in ACTIVE:
+            return
+        s = self.config.safety
+        problems = []
+        for i, n in enumerate(self.names):
+            f = fb.get(n)
+            if f is None:
+                self._missed[i] += 1
+                if self._missed[i] >= s.max_missed_replies:
+                    problems.append(f"motor {self._describe(n)} stopped answering ({self._missed[i]} ticks)")
+                continue
+            self._missed[i] = 0
+            if f.fault:
+                problems.append(f"motor {n!r} reports {f.status_name} (status 0x{f.status:X})")
+            elif get_protocol(self._mb.motors[n].protocol).has_status and f.status != mit.STATUS_ENABLED:
+                problems.append(f"motor {n!r} reports {f.status_name} while commanded (reset or brown-out?)")
+            if abs(f.velocity) > s.trip_velocity:
+                problems.append(
+                    f"motor {n!r} moves at {f.velocity:.2f} rad/s > trip_velocity={s.trip_velocity}"
+                )
+        if problems:
+            self._stop("; ".join(problems))
+            raise MotorError(f"arm stopped: {'; '.join(problems)}")
+
+    def _release_all(self) -> None:
+        # Zero gains before disabling, so the command a motor re-runs on its next enable is harmless.
+        errors = []
+        for what in ("zero", "disable"):
+            for n in self.names:
+                try:
+                    if what == "zero":
+                        self._mb.command(n, mit.ZERO_GAINS)
+                    else:
+                        self._mb.special(n, "disable")
+                except MotorError as e:
+                    errors.append(str(e))
+            try:
+                self._fb.update(self._mb.collect(self.names, self.config.reply_timeout_s))
+            except MotorError as e:
+                errors.append(str(e))
+        if errors:
+            self._faults.append("while releasing the motors: " + "; ".join(errors))
+
+    def _stop(self, reason: str) -> None:
+        log.error("stopping the arm: %s", reason)
+        self._faults.append(reason)
+        self._release_all()
+        self._mode = "fault"
+        self._target = None
+
+    def _estop_locked(self) -> None:
+        if self._mode != "estopped":
+            log.warning("e-stop: zero gains, disable (latched until reset)")
+        self._release_all()
+        self._mode = "estopped"
+        self._target = None
+
+
+# --- Zenoh ---------------------------------------------------------------------------------------------------
+
+
+def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), mode: str = "peer") -> Any:
+    """A zenoh 1.x config: explicit endpoints, multicast scouting off (a robot LAN should not be guessed at)."""
+    # TODO(service): switch to nr3d_serve.zenoh_config once it lands, so every program shares one builder.
+    import zenoh
+
+    if mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode {mode!r} unknown; expected 'peer', 'client' or 'router'")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+class BridgeNode:
+    """Connects a started :class:`Bridge` to Zenoh: targets and e-stops in, measured state out."""
+
+    def __init__(self, bridge: Bridge, session: Any, robot_id: str):
+        self.bridge = bridge
+        self.robot_id = robot_id
+        self.key = f"nr3d/{robot_id}"
+        self.rejected = 0
+        self.last_error = ""
+        self._seq = 0
+        self._pub = session.declare_publisher(f"{self.key}/state")
+        self._subs = [
+            session.declare_subscriber(f"{self.key}/target", self._on_target),
+            session.declare_subscriber(f"{self.key}/estop", self._on_estop),
+        ]
+
+    def _reject(self, why: str) -> None:
+        self.rejected += 1
+        self.last_error = why
+        log.warning("ignored target on %s/target: %s", self.key, why)
+
+    def _on_target(self, sample: Any) -> None:
+        try:
+            msg = protocol.decode_joints(sample.payload.to_bytes())
+            if set(msg.names) != set(self.bridge.names) or len(msg.names) != len(self.bridge.names):
+                raise ProtocolError(
+                    f"target joints {list(msg.names)} do not match the arm's {list(self.bridge.names)}"
+                )
+            order = [msg.names.index(n) for n in self.bridge.names]
+            # The stamp is wall-clock (Unix ns); carry its age over to the bridge's own clock.
+            age_s = max(protocol.age_ms(msg.stamp_ns) / 1e3, 0.0)
+            if not self.bridge.set_target(msg.positions[order], self.bridge.clock() - age_s):
+                self._reject(self.bridge.last_rejection)
+        except (ProtocolError, SafetyError) as e:
+            self._reject(str(e))
+
+    def _on_estop(self, sample: Any) -> None:
+        log.warning("e-stop received on %s/estop", self.key)
+        self.bridge.estop()
+
+    def publish(self, state: JointState) -> None:
+        self._seq += 1
+        st = state
+        if not np.all(np.isfinite(st.positions)):  # a motor never answered: send what we know, flagged
+            st = dataclasses.replace(
+                st,
+                positions=np.nan_to_num(st.positions),
+                velocities=np.nan_to_num(st.velocities),
+                efforts=np.nan_to_num(st.efforts),
+                faults=(*st.faults, "some motors have not answered; their values are 0"),
+            )
+        self._pub.put(protocol.encode_joints(st.to_message(self.robot_id, self._seq)))
+
+    def step(self) -> JointState:
+        """One tick and one state message; a fault is reported (logged, in the status word), not raised."""
+        try:
+            st = self.bridge.tick()
+        except MotorError as e:
+            self.last_error = str(e)
+            st = self.bridge.state
+        self.publish(st)
+        return st
+
+    def run(self, stop: threading.Event) -> None:
+        """Tick at ``control_hz`` until ``stop`` is set (a late tick is not made up, the schedule slips)."""
+        period = 1.0 / self.bridge.config.control_hz
+        nxt = time.monotonic()
+        while not stop.is_set():
+            self.step()
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay < -period:
+                nxt = time.monotonic()
+            stop.wait(max(delay, 0.0))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._pub.undeclare()
+
+
+# --- CLI -------------------------------------------------------------------------------------------------------
+
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="nr3d-bridge", description="CAN bridge for MIT-mode motors, over Zenoh.")
+    p.add_argument(
+        "--config", help="arm config (.toml or .json); default: the Koch-style arm on Damiao motors"
+    )
+    p.add_argument("--robot-id", default="koch", help="Zenoh keys are nr3d/<robot-id>/... (default: koch)")
+    p.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to (repeatable)")
+    p.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on (repeatable)")
+    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
+    p.add_argument("--interface", help="python-can interface (socketcan, slcan, gs_usb, pcan, virtual, ...)")
+    p.add_argument("--channel", help="CAN channel (can0, /dev/ttyACM0, ...)")
+    p.add_argument("--bitrate", type=int, help="bit/s (default 1000000)")
+    p.add_argument("--control-hz", type=float, help="control rate (default 30)")
+    p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
+    p.add_argument("--log-level", default="INFO")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = load_bridge_config(args.config) if args.config else koch_bridge_config()
+        over = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "control_hz")}
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
+    except Nr3dError as e:
+        print(f"nr3d-bridge: bad configuration: {e}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(json.dumps(bridge_config_to_dict(cfg), indent=2))
+        return 0
+    import zenoh
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        bridge = Bridge(cfg)
+    except Nr3dError as e:
+        print(f"nr3d-bridge: {e}", file=sys.stderr)
+        return 2
+    try:
+        bridge.start()
+        log.info(
+            "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)
+        )
+        with zenoh.open(zenoh_config(args.zenoh_connect, args.zenoh_listen, args.zenoh_mode)) as session:
+            node = BridgeNode(bridge, session, args.robot_id)
+            try:
+                node.run(stop)
+            finally:
+                node.close()
+    except Nr3dError as e:
+        print(f"nr3d-bridge: {e}", file=sys.stderr)
+        return 2
+    finally:
+        bridge.close()
+    return 0
+
+
+__all__ = [
+    "Bridge",
+    "BridgeConfig",
+    "BridgeNode",
+    "JointLimits",
+    "JointState",
+    "MotorGains",
+    "SafetyConfig",
+    "koch_bridge_config",
+    "koch_sim_motor_configs",
+    "main",
+    "open_bus",
+    "zenoh_config",
+]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,402 @@
+"""The bridge against simulated Damiao motors on a python-can virtual bus, with a trivial plant.
+
+Sim time drives both the motors' CAN timeout and the bridge's watchdog (one shared clock); replies travel
+through real python-can virtual buses and the bank's Notifier thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+from nr3d_clients.arm_config import bridge_config_to_dict, load_bridge_config
+from nr3d_clients.bridge import (
+    Bridge,
+    BridgeNode,
+    JointLimits,
+    MotorGains,
+    SafetyConfig,
+    koch_bridge_config,
+    koch_sim_motor_configs,
+    main,
+    zenoh_config,
+)
+from nr3d_clients.motors import mit
+from nr3d_clients.sim.can_motors import SimMotorBank
+
+from nr3d_serve import protocol
+from nr3d_serve.errors import ConfigError, MotorError, SafetyError
+
+_channels = itertools.count()
+NAMES = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+Q0 = np.array([0.3, -0.5, 0.4, 0.2, -0.1, -0.5])
+DT = 0.034  # about 30 Hz, in whole 2 ms physics substeps
+LIM = mit.MitLimits(12.5, 30.0, 10.0)
+
+
+class Arm:
+    """Koch sim motors + a trivial plant (I qdd = tau - b qd per joint) + a bridge + a bus sniffer."""
+
+    def __init__(self, q0=Q0, **overrides):
+        ch = f"arm-{next(_channels)}"
+        self.t = 0.0
+        self.lock = threading.Lock()
+        bus = lambda: can.Bus(interface="virtual", channel=ch, ignore_config=True)  # noqa: E731
+        self.buses = [bus(), bus(), bus()]
+        self.bank = SimMotorBank(self.buses[0], koch_sim_motor_configs(can_timeout_s=0.2), clock=self.clock)
+        self.bank.start()
+        self.sniffer = self.buses[2]
+        self.q = np.array(q0, dtype=float)
+        self.qd = np.zeros(6)
+        self.physics(0.002)
+        self.cfg = koch_bridge_config(interface="virtual", channel=ch, **overrides)
+        self.bridge = Bridge(self.buses[1], self.cfg, clock=self.clock)
+
+    def clock(self) -> float:
+        return self.t
+
+    def physics(self, duration: float, dt: float = 0.002, inertia: float = 2e-3, damping: float = 0.01):
+        with self.lock:
+            for _ in range(round(duration / dt)):
+                tau = self.bank.torques(self.q, self.qd)
+                self.qd = self.qd + dt * (tau - damping * self.qd) / inertia
+                self.q = self.q + dt * self.qd
+                self.t += dt
+                self.bank.update_measurement(self.q, self.qd, tau)
+
+    def cycle(self, n: int = 1):
+        for _ in range(n):
+            self.physics(DT)
+            st = self.bridge.tick()
+        return st
+
+    def sniffed(self) -> list[can.Message]:
+        out = []
+        while (m := self.sniffer.recv(timeout=0)) is not None:
+            out.append(m)
+        return out
+
+    def close(self):
+        self.bridge.close()
+        self.bank.stop()
+        for b in self.buses:
+            b.shutdown()
+
+
+@pytest.fixture
+def arm():
+    a = Arm()
+    yield a
+    a.close()
+
+
+def _statuses(arm: Arm) -> list[int]:
+    return [arm.bank.status(n) for n in NAMES]
+
+
+def test_start_holds_the_measured_position_before_enabling_so_nothing_jumps(arm):
+    st = arm.bridge.start()
+    np.testing.assert_allclose(st.positions, Q0, atol=1e-3)
+    assert st.mode == "holding" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
+    frames = arm.sniffed()
+    enable_at = min(i for i, m in enumerate(frames) if bytes(m.data) == mit.ENABLE)
+    for j, name in enumerate(NAMES):
+        # The last command each motor got before any enable is a hold at its measured position with gains.
+        before = [
+            mit.unpack_command(m.data, LIM)
+            for m in frames[:enable_at]
+            if m.arbitration_id == j + 1 and mit.special_kind(m.data) is None
+        ]
+        assert before, f"{name} got no command before enable"
+        assert before[-1].p == pytest.approx(Q0[j], abs=2e-3)
+        assert before[-1].kp > 0 and before[-1].v == pytest.approx(0.0, abs=0.02)
+    st = arm.cycle(15)  # half a second holding without a target
+    np.testing.assert_allclose(arm.q, Q0, atol=5e-3)
+    assert st.mode == "holding"
+
+
+def test_tracks_a_target_with_the_step_limit_per_tick(arm):
+    arm.bridge.start()
+    goal = Q0 + np.array([0.6, 0.0, -0.3, 0.0, 0.0, 0.2])
+    prev = arm.bridge.state.commanded
+    for _ in range(40):
+        arm.bridge.set_target(goal)
+        st = arm.cycle()
+        step = np.abs(st.commanded - prev)
+        assert np.all(step <= 0.1 + 1e-9)  # max_step = 0.1 rad per tick
+        assert np.all(step <= 2.0 * DT + 1e-9)  # max_velocity = 2 rad/s
+        prev = st.commanded
+    assert st.mode == "tracking"
+    np.testing.assert_allclose(arm.q, goal, atol=0.02)
+    assert arm.bridge.limit_events["velocity"] > 0
+    # What reached the motor is what the bridge says it commanded.
+    assert arm.bank.last_command("shoulder_pan").p == pytest.approx(goal[0], abs=1e-3)
+
+
+def test_max_step_binds_when_tighter_than_the_velocity_limit():
+    a = Arm(max_step=0.01)
+    try:
+        a.bridge.start()
+        prev = a.bridge.state.commanded
+        for _ in range(5):
+            a.bridge.set_target(Q0 + 1.0)
+            st = a.cycle()
+            assert np.all(np.abs(st.commanded - prev) <= 0.01 + 1e-9)
+            prev = st.commanded
+        assert a.bridge.limit_events["step"] == 5
+        np.testing.assert_allclose(st.commanded, Q0 + 0.05, atol=1e-3)  # from the measured start
+    finally:
+        a.close()
+
+
+def test_targets_are_clamped_to_the_joint_range(arm):
+    arm.bridge.start()
+    wild = np.array([5.0, 2.0, -9.0, 0.2, -0.1, 1.0])  # pan, lift, elbow and gripper beyond range
+    for _ in range(90):
+        arm.bridge.set_target(wild)
+        st = arm.cycle()
+        assert np.all(st.commanded <= arm.cfg.safety.joint_limits.upper)
+        assert np.all(st.commanded >= arm.cfg.safety.joint_limits.lower)
+    np.testing.assert_allclose(st.commanded, [2.2, 0.6, -1.57, 0.2, -0.1, 0.032], atol=1e-9)
+    assert np.all(arm.q <= np.array(arm.cfg.safety.joint_limits.upper) + 0.02)
+    assert arm.bridge.limit_events["range"] == 90
+
+
+def test_watchdog_holds_then_disables_then_a_fresh_target_rearms(arm):
+    arm.bridge.start()
+    goal = Q0 + 0.1
+    for _ in range(10):
+        arm.bridge.set_target(goal, stamp_s=arm.t)
+        st = arm.cycle()
+    assert st.mode == "tracking"
+    held = arm.q.copy()
+    st = arm.cycle(20)  # 0.67 s without a target > watchdog_hold_s = 0.5
+    assert st.mode == "holding" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
+    np.testing.assert_allclose(st.commanded, held, atol=5e-3)  # holds where it was, no further motion
+    np.testing.assert_allclose(arm.q, held, atol=5e-3)
+    st = arm.cycle(140)  # past watchdog_disable_s = 5 s
+    assert st.mode == "disabled"
+    assert _statuses(arm) == [mit.STATUS_DISABLED] * 6
+    assert arm.bank.last_command("elbow_flex").kp == 0.0  # zero gains before disable
+    arm.q[1] -= 0.2  # the limp arm sags while disabled
+    arm.bridge.set_target(goal)
+    st = arm.cycle()
+    assert st.mode == "tracking" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
+    # Re-armed from where it sagged to, not from the old command: at most one step away from it.
+    assert abs(st.commanded[1] - arm.q[1]) < 0.1 + 0.01
+
+
+def test_stale_and_garbage_targets_are_ignored_and_never_move_the_arm(arm):
+    arm.bridge.start()
+    arm.cycle(3)
+    assert arm.bridge.set_target(Q0 + 0.5, stamp_s=arm.t - 1.0) is False  # older than watchdog_hold_s
+    assert "old" in arm.bridge.last_rejection
+    for bad in ([0.0] * 5, [math.nan] * 6, [0.0, 0.0, math.inf, 0, 0, 0], "spam"):
+        with pytest.raises(SafetyError, match=r"refused|not a list"):
+            arm.bridge.set_target(bad)
+    assert arm.bridge.set_target(Q0 + 0.05, stamp_s=arm.t) is True
+    assert arm.bridge.set_target(Q0 + 0.5, stamp_s=arm.t - 0.1) is False  # out of order
+    assert arm.bridge.rejected_targets == 2
+    st = arm.cycle(10)  # 0.34 s: the one good target is still fresh
+    assert st.mode == "tracking"
+    np.testing.assert_allclose(st.commanded, Q0 + 0.05, atol=1e-6)
+    np.testing.assert_allclose(arm.q, Q0 + 0.05, atol=0.01)
+
+
+def test_a_motor_fault_stops_the_whole_arm_and_names_the_motor(arm):
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.2)
+    arm.cycle(2)
+    arm.bank.inject_fault("elbow_flex", mit.STATUS_OVER_CURRENT)
+    arm.bridge.set_target(Q0 + 0.2)
+    with pytest.raises(MotorError, match="'elbow_flex' reports over-current"):
+        arm.cycle()
+    st = arm.bridge.state
+    assert st.mode == "fault" and "elbow_flex" in st.status_word
+    statuses = _statuses(arm)
+    assert statuses[2] == mit.STATUS_OVER_CURRENT
+    assert all(s == mit.STATUS_DISABLED for i, s in enumerate(statuses) if i != 2)
+    assert arm.bridge.set_target(Q0) is False  # latched: targets ignored
+    commands = arm.bank.frame_counts("shoulder_pan")["command"]
+    st = arm.cycle(3)  # no raise, no motion, only zero-gain state probes
+    assert st.mode == "fault" and arm.bank.last_command("shoulder_pan").kp == 0.0
+    assert arm.bank.frame_counts("shoulder_pan")["command"] == commands + 3
+    with pytest.raises(SafetyError, match="reset"):
+        arm.bridge.start()
+
+
+def test_a_motor_that_stops_answering_mid_run_stops_the_arm(arm):
+    arm.bridge.start()
+    arm.bank.set_silent("wrist_roll")
+    with pytest.raises(MotorError, match=r"'wrist_roll'.*stopped answering"):
+        arm.cycle(3)  # max_missed_replies = 3
+    assert [s for n, s in zip(NAMES, _statuses(arm), strict=True) if n != "wrist_roll"] == [0] * 5
+
+
+def test_a_silent_motor_at_start_is_named_and_nothing_is_enabled(arm):
+    arm.bank.set_silent("wrist_flex")
+    with pytest.raises(MotorError, match=r"'wrist_flex' \(can_id 0x4, reply id 0x14") as e:
+        arm.bridge.start()
+    assert "shoulder_pan" not in str(e.value)
+    assert all(arm.bank.frame_counts(n)["enable"] == 0 for n in NAMES)
+    with pytest.raises(MotorError, match="not started"):
+        arm.bridge.tick()
+
+
+def test_start_refuses_an_arm_measured_outside_its_range():
+    a = Arm(q0=[0.0, 1.2, 0.0, 0.0, 0.0, 0.0])  # shoulder_lift at 1.2 rad, range ends at 0.6
+    try:
+        with pytest.raises(SafetyError, match=r"'shoulder_lift' measures 1\.200"):
+            a.bridge.start()
+        assert all(a.bank.frame_counts(n)["enable"] == 0 for n in NAMES)
+    finally:
+        a.close()
+
+
+def test_estop_zero_gains_then_disable_latched_until_reset(arm):
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.2)
+    arm.cycle(3)
+    arm.sniffed()
+    arm.bridge.estop()
+    frames = [m for m in arm.sniffed() if m.arbitration_id == 3]  # elbow_flex
+    kinds = [mit.special_kind(m.data) or f"kp={mit.unpack_command(m.data, LIM).kp:g}" for m in frames]
+    assert kinds[:2] == ["kp=0", "disable"]
+    assert _statuses(arm) == [mit.STATUS_DISABLED] * 6
+    assert arm.bridge.set_target(Q0 + 0.2) is False
+    st = arm.cycle(5)
+    assert st.mode == "estopped" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+    st = arm.bridge.reset()
+    assert st.mode == "holding" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
+
+
+@pytest.mark.parametrize("field", ["max_step", "max_velocity", "watchdog_hold_s", "trip_velocity"])
+@pytest.mark.parametrize("value", [math.nan, -0.1, 0.0, math.inf])
+def test_invalid_safety_limits_are_refused_with_the_value_quoted(field, value):
+    with pytest.raises(SafetyError, match=f"{field}={value!r}".replace("(", r"\(").replace(".", r"\.")):
+        koch_bridge_config(**{field: value})
+
+
+def test_invalid_gains_ranges_and_watchdog_order_are_refused():
+    with pytest.raises(SafetyError, match=r"kp\[0\]=nan"):
+        MotorGains((math.nan,), (0.1,))
+    with pytest.raises(SafetyError, match=r"kd\[0\]=-0\.1"):
+        MotorGains((5.0,), (-0.1,))
+    with pytest.raises(SafetyError, match=r"lower=1\.0 >= upper=0\.5"):
+        JointLimits((1.0,), (0.5,))
+    with pytest.raises(SafetyError, match="must exceed watchdog_hold_s"):
+        SafetyConfig(JointLimits((0.0,), (1.0,)), watchdog_hold_s=2.0, watchdog_disable_s=1.0)
+    with pytest.raises(ConfigError, match="control_hz=-30"):
+        koch_bridge_config(control_hz=-30)
+
+
+def test_config_file_round_trip_and_bad_values_in_files(tmp_path):
+    cfg = koch_bridge_config(interface="virtual", channel="x", max_step=0.05)
+    p = tmp_path / "arm.json"
+    p.write_text(json.dumps(bridge_config_to_dict(cfg)))
+    assert load_bridge_config(p) == cfg
+    toml = tmp_path / "arm.toml"
+    toml.write_text(
+        'interface = "slcan"\nchannel = "/dev/ttyACM0"\n[safety]\nmax_step = nan\n'
+        '[[motors]]\nname = "shoulder_pan"\ncan_id = 1\nmaster_id = 0x11\n'
+    )
+    with pytest.raises(SafetyError, match=r"arm\.toml.*max_step=nan"):
+        load_bridge_config(toml)
+    toml.write_text(
+        '[[motors]]\nname = "shoulder_pan"\ncan_id = 1\nmaster_id = 0x11\nkp = 8\nkd = 0.2\nlower = -1\nupper = 1\n'
+    )
+    one = load_bridge_config(toml)
+    assert one.names == ("shoulder_pan",) and one.safety.joint_limits.lower == (-1,)
+    toml.write_text('[[motors]]\nname = "gizmo"\ncan_id = 9\nmaster_id = 0x19\n')
+    with pytest.raises(ConfigError, match=r"'gizmo'.*missing"):
+        load_bridge_config(toml)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_zenoh_targets_garbage_and_estop_on_loopback():
+    import zenoh
+
+    arm = Arm()
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    stop = threading.Event()
+    states: list[protocol.JointsMessage] = []
+
+    def physics():  # the plant runs on its own, at roughly real time
+        while not stop.is_set():
+            arm.physics(0.01)
+            time.sleep(0.01)
+
+    with (
+        zenoh.open(zenoh_config(listen=[endpoint])) as robot,
+        zenoh.open(zenoh_config(connect=[endpoint])) as executor,
+    ):
+        arm.bridge.start()
+        node = BridgeNode(arm.bridge, robot, "r1")
+        sub = executor.declare_subscriber(
+            "nr3d/r1/state", lambda s: states.append(protocol.decode_joints(s.payload.to_bytes()))
+        )
+        threads = [threading.Thread(target=physics), threading.Thread(target=node.run, args=(stop,))]
+        for th in threads:
+            th.start()
+        try:
+            goal = Q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+            target_pub = executor.declare_publisher("nr3d/r1/target")
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and abs(arm.q[0] - goal[0]) > 0.02:
+                msg = protocol.JointsMessage("r1", protocol.now_ns(), NAMES[::-1], goal[::-1].copy())
+                target_pub.put(protocol.encode_joints(msg))  # names in another order: mapped by name
+                executor.put("nr3d/r1/target", b"not an nr3d message")
+                time.sleep(0.03)
+            assert abs(arm.q[0] - goal[0]) <= 0.02
+            assert node.rejected > 0 and "magic" in node.last_error
+            other = protocol.JointsMessage("r1", protocol.now_ns(), ("a", "b"), np.array([9.0, 9.0]))
+            target_pub.put(protocol.encode_joints(other))  # well formed, but not this arm's joints
+            time.sleep(0.2)
+            assert "do not match" in node.last_error
+            assert abs(arm.q[0] - goal[0]) <= 0.02
+            executor.put("nr3d/r1/estop", b"")
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not (states and states[-1].status == "estopped"):
+                time.sleep(0.02)
+            assert states[-1].status == "estopped"
+            assert _statuses(arm) == [mit.STATUS_DISABLED] * 6
+            assert states[-1].names == NAMES
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(5)
+            sub.undeclare()
+            node.close()
+            arm.close()
+
+
+def test_cli_reports_the_silent_motor_and_prints_config(capsys):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    r = subprocess.run(
+        [sys.executable, "-m", "nr3d_clients.bridge", "--interface", "virtual", "--channel", "empty-bus"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert r.returncode == 2
+    assert "no reply from motor(s) 'shoulder_pan' (can_id 0x1" in r.stderr and "'gripper'" in r.stderr
+    assert main(["--print-config", "--interface", "virtual", "--bitrate", "500000"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["interface"] == "virtual" and printed["bitrate"] == 500000
+    assert [m["name"] for m in printed["motors"]] == list(NAMES)
