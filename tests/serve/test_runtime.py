@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -13,6 +11,7 @@ import numpy as np
 import onnx
 import pytest
 from contract_model import build_contract_model, reference_actions
+from serve_helpers import png_claiming
 
 from nr3d_serve.errors import CheckpointError, ConfigError, InputError
 from nr3d_serve.protocol import FrameMessage
@@ -21,15 +20,6 @@ from nr3d_serve.settings import DEFAULT_MODEL, Settings, load_settings
 from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
 
 CAMS = ("front", "wrist")
-
-
-def png_claiming(width: int, height: int) -> bytes:
-    """A tiny PNG whose IHDR claims width x height (a decompression bomb's header)."""
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    chunk = b"IHDR" + ihdr
-    return (
-        b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + chunk + struct.pack(">I", zlib.crc32(chunk)) + b"IEND"
-    )
 
 
 def rgb(seed: int, h: int = 48, w: int = 64) -> np.ndarray:

@@ -1,0 +1,346 @@
+"""The HTTP API against a real uvicorn subprocess: every endpoint, auth, batching, bad input, schemathesis."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from contract_model import reference_actions
+from serve_helpers import REPO, Server, load_json, metric_value, png_claiming, running_server
+
+from nr3d_serve.errors import InputError
+from nr3d_serve.protocol import FrameMessage, decode_actions, encode_frame, now_ns
+from nr3d_serve.remote import HttpPolicy
+from nr3d_serve.runtime import encode_image
+from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
+
+CAMS = ("front", "wrist")
+BODY_LIMIT = 200_000
+
+
+@pytest.fixture(scope="module")
+def server(models: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    env = {
+        "NR3D_MODEL": str(models["trunk"]),
+        "NR3D_ZENOH_ENABLED": "false",
+        "NR3D_MAX_BODY_BYTES": str(BODY_LIMIT),
+        "NR3D_MAX_BATCH": "8",
+        "NR3D_BATCH_WINDOW_MS": "2",
+    }
+    with running_server(env, tmp_path_factory.mktemp("http") / "server.log") as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def client(server: Server) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        yield c
+
+
+def rgb(seed: int, h: int = 48, w: int = 80) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def K(h: int = 48, w: int = 80) -> list[list[float]]:
+    return intrinsics_from_fov(h, w, 60.0).tolist()
+
+
+def form(seed: int = 0, state: object = None, intr: object = "default", cams=CAMS, enc: str = "png") -> dict:
+    files = {
+        c: (f"{c}.{enc}", encode_image(rgb(seed + i), c, enc).data, f"image/{enc}")
+        for i, c in enumerate(cams)
+    }
+    data = {"state": json.dumps(list(np.linspace(-1, 1, 6) + seed) if state is None else state)}
+    if intr == "default":
+        intr = {c: K() for c in cams}
+    if intr is not None:
+        data["intrinsics"] = json.dumps(intr)
+    return {"files": files, "data": data}
+
+
+def expected(seed: int, model: Path) -> np.ndarray:
+    ims = np.stack([cv2.resize(rgb(seed + i), (64, 64), interpolation=cv2.INTER_LINEAR) for i in range(2)])
+    k = scale_intrinsics(np.array([K(), K()], np.float32), 64 / 80, 64 / 48)
+    return reference_actions(ims, k, (np.linspace(-1, 1, 6) + seed).astype(np.float32), model)
+
+
+def test_health_ready_policy_docs(client: httpx.Client) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").json() == {"ready": True, "model_loaded": True, "zenoh": None}
+    p = client.get("/v1/policy").json()
+    assert p["model_id"] == "trunk" and p["head"] == "act" and p["chunk_size"] == 4
+    assert [c["name"] for c in p["cameras"]] == list(CAMS) and p["cameras"][0]["height"] == 64
+    assert len(p["state_names"]) == 6 and p["action_names"][-1] == "gripper.pos"
+    assert client.get("/docs").status_code == 200
+    doc = client.get("/openapi.json").json()
+    body = doc["paths"]["/v1/act"]["post"]["requestBody"]["content"]
+    assert {"front", "wrist", "state"} <= set(body["multipart/form-data"]["schema"]["properties"])
+
+
+def test_act_multipart_answers_the_models_actions(client: httpx.Client, models: dict[str, Path]) -> None:
+    r = client.post("/v1/act", **_with_seq(form(3), 17))
+    assert r.status_code == 200, r.text
+    j = r.json()
+    assert j["seq"] == 17 and j["model_id"] == "trunk" and len(j["names"]) == 6
+    assert set(j["timing_ms"]) == {"decode", "queue", "inference", "total"}
+    np.testing.assert_allclose(np.array(j["actions"]), expected(3, models["trunk"]), rtol=1e-4, atol=1e-4)
+
+
+def _with_seq(f: dict, seq: int) -> dict:
+    f["data"]["seq"] = str(seq)
+    return f
+
+
+def test_act_octet_stream_frame_json_and_binary_replies(
+    client: httpx.Client, models: dict[str, Path]
+) -> None:
+    ims = [encode_image(rgb(5 + i), c, "png") for i, c in enumerate(CAMS)]
+    k = {c: np.array(K(), np.float32) for c in CAMS}
+    frame = FrameMessage("r", 9, now_ns(), ims, (np.linspace(-1, 1, 6) + 5).astype(np.float32), k)
+    body = encode_frame(frame)
+    h = {"Content-Type": "application/octet-stream"}
+    j = client.post("/v1/act", content=body, headers=h).json()
+    want = expected(5, models["trunk"])
+    np.testing.assert_allclose(np.array(j["actions"]), want, rtol=1e-4, atol=1e-4)
+    r = client.post("/v1/act", content=body, headers=dict(h, Accept="application/octet-stream"))
+    chunk, _ = decode_actions(r.content)
+    assert chunk.seq == 9
+    np.testing.assert_allclose(chunk.actions, want, rtol=1e-4, atol=1e-4)
+    # the remote client speaks exactly this
+    pol = HttpPolicy(server_url(client))
+    assert pol.spec.camera_names == CAMS
+    obs = Observation({c: rgb(5 + i) for i, c in enumerate(CAMS)}, np.linspace(-1, 1, 6) + 5, k, seq=4)
+    pol.image_encoding = "png"
+    out = pol.infer(obs)
+    assert out.seq == 4
+    np.testing.assert_allclose(out.actions, want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(InputError, match="state has 2 values"):
+        pol.infer(Observation(obs.images, np.zeros(2), k))
+    pol.close()
+
+
+def server_url(client: httpx.Client) -> str:
+    return str(client.base_url).rstrip("/")
+
+
+def _bad_requests() -> list[tuple[str, dict, int, str]]:
+    good = form(1)
+    trunc = encode_image(rgb(1), "front", "jpeg").data
+    cases = [
+        (
+            "not an image",
+            _replace_file(good, "front", b"hello there, not an image"),
+            422,
+            "not a JPEG or PNG",
+        ),
+        ("truncated jpeg", _replace_file(good, "front", trunc[: len(trunc) // 2]), 422, "truncated"),
+        ("bomb png", _replace_file(good, "front", png_claiming(50000, 50000)), 422, "over the limit"),
+        ("unknown camera", form(1, cams=("front", "wrist", "top")), 422, "unknown ['top']"),
+        ("missing camera", form(1, cams=("front",), intr={"front": K()}), 422, "missing ['wrist']"),
+        ("state length", form(1, state=[1, 2, 3]), 422, "state has 3 values, the policy expects 6"),
+        ("nan state", _raw_state(good, "[NaN, 0, 0, 0, 0, 0]"), 422, "NaN or infinite"),
+        ("inf state", _raw_state(good, "[Infinity, 0, 0, 0, 0, 0]"), 422, "NaN or infinite"),
+        ("state not json", _raw_state(good, "[1, 2,"), 400, "not valid JSON"),
+        ("state of strings", form(1, state=["a"] * 6), 422, "array of numbers"),
+        (
+            "no state",
+            {"files": good["files"], "data": {"intrinsics": good["data"]["intrinsics"]}},
+            422,
+            "missing 'state'",
+        ),
+        ("zero focal", form(1, intr={c: [[0, 0, 40], [0, 50, 24], [0, 0, 1]] for c in CAMS}), 422, "fx=0.0"),
+        (
+            "negative focal",
+            form(1, intr={c: [[50, 0, 40], [0, -5, 24], [0, 0, 1]] for c in CAMS}),
+            422,
+            "fy=-5.0",
+        ),
+        ("K wrong size", form(1, intr={c: [1, 2, 3] for c in CAMS}), 422, "3x3"),
+        ("K unknown camera", form(1, intr={"front": K(), "wrist": K(), "top": K()}), 422, "unknown camera"),
+        ("no intrinsics", form(1, intr=None), 422, "intrinsics for camera 'front' are required"),
+        ("seq not int", _with_seq(form(1), "x"), 422, "'seq' must be an integer"),
+    ]
+    return cases
+
+
+def _replace_file(f: dict, cam: str, data: bytes) -> dict:
+    files = dict(f["files"])
+    files[cam] = (f"{cam}.bin", data, "application/octet-stream")
+    return {"files": files, "data": dict(f["data"])}
+
+
+def _raw_state(f: dict, text: str) -> dict:
+    return {"files": f["files"], "data": dict(f["data"], state=text)}
+
+
+def test_bad_input_corpus_is_refused_clearly_and_the_service_keeps_serving(
+    client: httpx.Client, server: Server, models: dict[str, Path]
+) -> None:
+    for name, kwargs, status, msg in _bad_requests():
+        r = client.post("/v1/act", **kwargs)
+        assert r.status_code == status, (name, r.status_code, r.text)
+        assert msg in r.json()["detail"], (name, r.json())
+    raw = [
+        ("text/plain", b"hello", 415, "not supported"),
+        ("multipart/form-data", b"--x\r\n", 400, "boundary"),
+        (
+            "multipart/form-data; boundary=abc",
+            b'--abc\r\nContent-Disposition: form-data; name="s"\r\n\r\nxx',
+            400,
+            "truncated",
+        ),
+        ("application/octet-stream", b"\x00" * 40, 400, "bad magic"),
+        ("application/octet-stream", b"NR3D\x01\x01\x00\x00\xff\xff\x00\x00{}", 400, "header length"),
+        ("application/octet-stream", b"x" * (BODY_LIMIT + 1), 413, "exceeds the limit"),
+    ]
+    for ctype, body, status, msg in raw:
+        r = client.post("/v1/act", content=body, headers={"Content-Type": ctype})
+        assert r.status_code == status, (ctype, r.text)
+        assert msg in r.json()["detail"], (ctype, r.json())
+    # a body over the limit sent without Content-Length (chunked) is cut off while reading
+    r = client.post(
+        "/v1/act", content=iter([b"y" * 50_000] * 5), headers={"Content-Type": "application/octet-stream"}
+    )
+    assert r.status_code == 413
+    stale = encode_frame(
+        FrameMessage("r", 1, now_ns() - 10**10, [encode_image(rgb(0), c) for c in CAMS], np.zeros(6), None)
+    )
+    r = client.post("/v1/act", content=stale, headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 422 and r.json()["code"] == "stale"
+    r = client.post("/v1/act", **form(2))
+    assert r.status_code == 200
+    np.testing.assert_allclose(
+        np.array(r.json()["actions"]), expected(2, models["trunk"]), rtol=1e-4, atol=1e-4
+    )
+    assert server.proc.poll() is None
+    text = server.metrics()
+    assert metric_value(text, "nr3d_requests_total", transport="http", outcome="bad_request") >= 20
+    assert metric_value(text, "nr3d_stale_frames_dropped_total") >= 1
+
+
+def test_concurrent_requests_are_batched_and_each_gets_its_own_answer(
+    client: httpx.Client, server: Server, models: dict[str, Path]
+) -> None:
+    seeds = list(range(10, 26))
+    single = {s: np.array(client.post("/v1/act", **_with_seq(form(s), s)).json()["actions"]) for s in seeds}
+
+    def one(s: int) -> tuple[int, np.ndarray]:
+        with httpx.Client(base_url=server.url, timeout=10) as c:
+            j = c.post("/v1/act", **_with_seq(form(s), s)).json()
+            return j["seq"], np.array(j["actions"])
+
+    for _ in range(5):  # piling up behind a running batch is likely, not certain: a few rounds
+        before = server.metrics()
+        with ThreadPoolExecutor(len(seeds)) as ex:
+            answers = list(ex.map(one, seeds))
+        assert [a[0] for a in answers] == seeds
+        for s, (_, act) in zip(seeds, answers, strict=True):
+            np.testing.assert_allclose(act, single[s], rtol=1e-5, atol=1e-5)
+        after = server.metrics()
+        runs = metric_value(after, "nr3d_batch_size_count") - metric_value(before, "nr3d_batch_size_count")
+        reqs = metric_value(after, "nr3d_batch_size_sum") - metric_value(before, "nr3d_batch_size_sum")
+        assert reqs == len(seeds)
+        if runs < reqs:
+            break
+    assert runs < reqs, "no batch of more than one request was seen in /metrics"
+    assert metric_value(after, "nr3d_stage_ms_count", stage="inference") > 0
+
+
+def test_schemathesis_finds_no_server_errors(server: Server) -> None:
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "schemathesis.cli",
+            "run",
+            server.url + "/openapi.json",
+            "--checks",
+            "not_a_server_error",
+            "--max-examples",
+            "25",
+            "--phases",
+            "examples,coverage,fuzzing",
+            "--seed",
+            "1",
+            "--no-shrink",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=REPO,
+    )
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    assert server.proc.poll() is None
+
+
+def test_auth_token_guards_v1_only(models: dict[str, Path], tmp_path: Path) -> None:
+    env = {"NR3D_MODEL": str(models["act"]), "NR3D_ZENOH_ENABLED": "0", "NR3D_API_TOKEN": "s3cret-token"}
+    with running_server(env, tmp_path / "auth.log") as srv:
+
+        def status(path: str, token: str | None) -> int:
+            req = urllib.request.Request(srv.url + path)
+            if token is not None:
+                req.add_header("Authorization", f"Bearer {token}")
+            try:
+                with urllib.request.urlopen(req, timeout=5) as r:
+                    return r.status
+            except urllib.error.HTTPError as e:
+                return e.code
+
+        assert status("/v1/policy", None) == 401
+        assert status("/v1/policy", "wrong") == 401
+        assert status("/v1/policy", "s3cret-token") == 200
+        assert (
+            status("/healthz", None) == 200
+            and status("/readyz", None) == 200
+            and status("/metrics", None) == 200
+        )
+        f = form(0, intr={c: K() for c in CAMS})
+        assert httpx.post(srv.url + "/v1/act", **f).status_code == 401
+        pol = HttpPolicy(srv.url, token="s3cret-token")
+        assert pol.spec.model_id == "contract-act"
+        assert pol.infer(
+            Observation(
+                {c: rgb(i) for i, c in enumerate(CAMS)}, np.zeros(6), {c: np.array(K()) for c in CAMS}
+            )
+        ).actions.shape == (4, 6)
+        assert load_json(srv.url + "/readyz")["ready"]
+
+
+def test_startup_errors_name_the_setting(tmp_path: Path) -> None:
+    env = {"NR3D_MODEL": str(tmp_path / "missing.onnx"), "NR3D_ZENOH_ENABLED": "0"}
+    srv = Server(env, tmp_path / "bad.log")
+    try:
+        srv.proc.wait(60)
+        assert srv.proc.returncode != 0
+        assert "NR3D_MODEL" in srv.log() and "missing.onnx" in srv.log()
+    finally:
+        srv.stop()
+
+
+def test_importing_and_starting_the_app_never_imports_torch(models: dict[str, Path]) -> None:
+    code = (
+        "import asyncio, sys\n"
+        "import nr3d_serve.app as m\n"
+        "async def main():\n"
+        "    async with m.app.router.lifespan_context(m.app):\n"
+        "        assert m.app.state.service.policy is not None\n"
+        "asyncio.run(main())\n"
+        "print('torch' in sys.modules)\n"
+    )
+    env = {"NR3D_MODEL": str(models["act"]), "NR3D_ZENOH_ENABLED": "false", "PATH": "/usr/bin:/bin"}
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, cwd=REPO
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
