@@ -1,0 +1,193 @@
+"""Static int8 quantisation of an exported policy with ``onnxruntime.quantization``, calibrated on real frames.
+
+A naive QDQ pass (every operator, per-tensor) can run slower than fp32 on x86 CPUs: every quantised elementwise op
+adds a QuantizeLinear/DequantizeLinear pair and the fp32 <-> int8 traffic eats the VNNI gain. A recipe therefore
+says which operator types are quantised (Conv/MatMul/Gemm are where the FLOPs are) and which nodes stay fp32 (the
+first conv, whose input is the raw [0,1] image; the depth net's min-max normalisation, which divides by a data
+range and would amplify int8 error; attention softmax). ``bench/export_latency.py --int8-study`` times the
+recipes; the default below is the one that measured fastest with a small action error (docs/export.md).
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quantize_static,
+)
+
+from nr3d_serve.errors import ExportError
+
+from .onnx_verify import Feeds, make_session
+
+# node-name patterns (TorchScript exporter names nodes after the module path) kept fp32 by ``exclude_sensitive``
+SENSITIVE_PATTERNS: tuple[str, ...] = (r"depth", r"[Ss]oftmax", r"pseudo")
+
+
+@dataclass(frozen=True)
+class Int8Recipe:
+    """How to quantise: format, operator types, weight granularity and which nodes stay fp32."""
+
+    name: str = "qdq_conv_matmul_pc"
+    quant_format: str = "qdq"  # "qdq" or "qoperator"
+    op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
+    per_channel: bool = True
+    reduce_range: bool = False
+    activation: str = "s8"  # "s8" or "u8"
+    exclude_first_conv: bool = True
+    exclude_sensitive: bool = True  # nodes matching SENSITIVE_PATTERNS stay fp32
+    preprocess: bool = True  # quant_pre_process: shape inference + ORT's basic optimisation before quantising
+    calibrate: str = "minmax"  # "minmax" or "entropy" / "percentile"
+    extra: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+
+
+DEFAULT_RECIPE = Int8Recipe()
+
+
+class FeedsReader(CalibrationDataReader):
+    """Calibration samples one observation at a time (batch 1) from a list of batched feed dicts."""
+
+    def __init__(self, feeds: Sequence[Feeds]) -> None:
+        self._items = [
+            {k: v[i : i + 1] for k, v in f.items()} for f in feeds for i in range(len(f["images"]))
+        ]
+        self._it = iter(self._items)
+
+    def get_next(self) -> Feeds | None:
+        return next(self._it, None)
+
+    def rewind(self) -> None:
+        self._it = iter(self._items)
+
+
+def _excluded_nodes(model: onnx.ModelProto, recipe: Int8Recipe) -> list[str]:
+    names: list[str] = []
+    if recipe.exclude_first_conv:
+        first = next((n for n in model.graph.node if n.op_type == "Conv"), None)
+        if first is not None:
+            names.append(first.name)
+    if recipe.exclude_sensitive:
+        pat = re.compile("|".join(SENSITIVE_PATTERNS))
+        names += [n.name for n in model.graph.node if pat.search(n.name) and n.name not in names]
+    return names
+
+
+def quantize(
+    fp32: bytes,
+    calib: Sequence[Feeds],
+    recipe: Int8Recipe = DEFAULT_RECIPE,
+    log: Callable[[str], Any] = print,
+) -> bytes:
+    """The int8 model (serialised) of the fp32 model ``fp32``, calibrated on ``calib``."""
+    if not calib:
+        raise ExportError("int8 quantisation needs calibration frames; the calibration set is empty")
+    with tempfile.TemporaryDirectory(prefix="nr3d-int8-") as tmp:
+        src, pre, dst = Path(tmp, "fp32.onnx"), Path(tmp, "pre.onnx"), Path(tmp, "int8.onnx")
+        src.write_bytes(fp32)
+        model_in = src
+        if recipe.preprocess:
+            from onnxruntime.quantization.shape_inference import quant_pre_process
+
+            try:
+                quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+                model_in = pre
+            except Exception as e:  # pre-processing is an optimisation; report and go on without it
+                log(f"int8: quant_pre_process failed ({type(e).__name__}: {e}); quantising the raw graph")
+        model = onnx.load(str(model_in))
+        act = QuantType.QInt8 if recipe.activation == "s8" else QuantType.QUInt8
+        method = {
+            "minmax": CalibrationMethod.MinMax,
+            "entropy": CalibrationMethod.Entropy,
+            "percentile": CalibrationMethod.Percentile,
+        }[recipe.calibrate]
+        try:
+            quantize_static(
+                str(model_in),
+                str(dst),
+                FeedsReader(calib),
+                quant_format=QuantFormat.QDQ if recipe.quant_format == "qdq" else QuantFormat.QOperator,
+                op_types_to_quantize=list(recipe.op_types) if recipe.op_types else None,
+                per_channel=recipe.per_channel,
+                reduce_range=recipe.reduce_range,
+                activation_type=act,
+                weight_type=QuantType.QInt8,
+                nodes_to_exclude=_excluded_nodes(model, recipe),
+                calibrate_method=method,
+                extra_options={"ActivationSymmetric": recipe.activation == "s8", **recipe.extra},
+            )
+        except Exception as e:
+            raise ExportError(f"int8 quantisation ({recipe.name}) failed: {type(e).__name__}: {e}") from e
+        return dst.read_bytes()
+
+
+def time_model(model: bytes, feeds: Feeds, threads: int, runs: int = 20, warmup: int = 3) -> dict[str, float]:
+    """Median and p99 latency (ms) of one session run on ``feeds``."""
+    sess = make_session(model, threads)
+    for _ in range(warmup):
+        sess.run(None, feeds)
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {"p50": float(np.percentile(ts, 50)), "p99": float(np.percentile(ts, 99))}
+
+
+def action_error(a: bytes, b: bytes, feeds: Sequence[Feeds], action_kinds: Sequence[str]) -> dict[str, float]:
+    """Max and mean abs difference of the ``actions`` of models ``a`` and ``b`` on the non-binary dims (robot
+    units), and the fraction of thresholded binary entries that differ."""
+    binary = np.array([k == "binary" for k in action_kinds])
+    sa, sb = make_session(a), make_session(b)
+    errs = [np.abs(sa.run(["actions"], f)[0] - sb.run(["actions"], f)[0]) for f in feeds]  # (B, T, A) each
+    cont = np.concatenate([e[..., ~binary].ravel() for e in errs])
+    flips = np.concatenate([e[..., binary].ravel() > 0.5 for e in errs])
+    return {
+        "max": float(cont.max()) if cont.size else 0.0,
+        "mean": float(cont.mean()) if cont.size else 0.0,
+        "binary_flip_rate": float(flips.mean()) if flips.size else 0.0,
+    }
+
+
+def quantize_for_export(
+    fp32: bytes,
+    calib: Sequence[Feeds],
+    *,
+    action_kinds: Sequence[str],
+    recipe: Int8Recipe = DEFAULT_RECIPE,
+    threads: int = 1,
+    log: Callable[[str], Any] = print,
+) -> tuple[bytes, dict[str, Any]]:
+    """Quantise, then measure the int8 model against fp32: action error on the calibration frames (robot
+    units, non-binary dims; binary flips as a rate) and the speed-up at batch 1. Returns the int8 model and the figures stored in its metadata."""
+    int8 = quantize(fp32, calib, recipe, log)
+    err = action_error(fp32, int8, calib, action_kinds)
+    one = {k: v[:1] for k, v in calib[0].items()}
+    t_fp32, t_int8 = time_model(fp32, one, threads), time_model(int8, one, threads)
+    figures = {
+        "recipe": {k: v for k, v in asdict(recipe).items() if k != "extra"},
+        "action_error_max": err["max"],
+        "action_error_mean": err["mean"],
+        "binary_flip_rate": err["binary_flip_rate"],
+        "error_measured_on": f"{sum(len(f['images']) for f in calib)} calibration frames",
+        "fp32_ms_p50": t_fp32["p50"],
+        "int8_ms_p50": t_int8["p50"],
+        "speedup_vs_fp32": t_fp32["p50"] / t_int8["p50"],
+        "threads": threads,
+    }
+    log(
+        f"int8 ({recipe.name}): action error vs fp32 max {err['max']:.3g} mean {err['mean']:.3g};"
+        f" {t_int8['p50']:.2f} ms vs fp32 {t_fp32['p50']:.2f} ms (x{figures['speedup_vs_fp32']:.2f}, {threads} threads)"
+    )
+    return int8, figures
