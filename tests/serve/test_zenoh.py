@@ -1,0 +1,177 @@
+"""The Zenoh side against a real uvicorn subprocess: act queryable, frame/actions topics, stale, malformed."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from serve_helpers import Server, load_json, metric_value, running_server
+
+from nr3d_serve.errors import InputError, TransportError
+from nr3d_serve.protocol import (
+    FrameMessage,
+    decode_actions,
+    decode_error,
+    encode_frame,
+    message_kind,
+    now_ns,
+)
+from nr3d_serve.remote import HttpPolicy, ZenohPolicy
+from nr3d_serve.runtime import encode_image
+from nr3d_serve.spec import Observation, PolicySpec, intrinsics_from_fov
+from nr3d_serve.zenoh_config import build_zenoh_config, open_session
+
+CAMS = ("front", "wrist")
+
+
+@pytest.fixture(scope="module")
+def server(models: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    env = {"NR3D_MODEL": str(models["act"]), "NR3D_MAX_FRAME_AGE_MS": "500", "NR3D_INSTANCE": "test-svc"}
+    with running_server(env, tmp_path_factory.mktemp("zenoh") / "server.log") as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def session(server: Server) -> Iterator[zenoh.Session]:
+    s = open_session(build_zenoh_config("peer", connect=server.zenoh))
+    deadline = time.monotonic() + 10
+    while not list(s.liveliness().get("nr3d/service/*", timeout=1.0)) and time.monotonic() < deadline:
+        time.sleep(0.1)  # connected once the service's liveliness token is visible
+    yield s
+    s.close()
+
+
+def obs(seed: int, seq: int = 0) -> Observation:
+    rng = np.random.default_rng(seed)
+    ims = {c: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for c in CAMS}
+    k = {c: intrinsics_from_fov(32, 32, 60.0) for c in CAMS}
+    return Observation(ims, np.linspace(0, 1, 6) * seed, k, seq=seq)
+
+
+def frame(seed: int, seq: int, robot: str = "", stamp: int | None = None) -> bytes:
+    o = obs(seed, seq)
+    ims = [encode_image(o.images[c], c, "png") for c in CAMS]
+    return encode_frame(
+        FrameMessage(
+            robot, seq, now_ns() if stamp is None else stamp, ims, o.state.astype(np.float32), o.intrinsics
+        )
+    )
+
+
+def test_liveliness_token_announces_the_service(session: zenoh.Session) -> None:
+    keys = [str(r.ok.key_expr) for r in session.liveliness().get("nr3d/service/*", timeout=2.0) if r.ok]
+    assert keys == ["nr3d/service/test-svc"]
+
+
+def test_act_queryable_matches_http_and_the_spec(session: zenoh.Session, server: Server) -> None:
+    zp = ZenohPolicy(session, "arm1", timeout=5.0, image_encoding="png")
+    hp = HttpPolicy(server.url, image_encoding="png")
+    assert zp.spec == hp.spec and zp.spec.model_id == "contract-act"
+    assert zp.spec == PolicySpec.from_dict(load_json(server.url + "/v1/policy")["spec"])
+    for seed in (1, 2, 3):
+        a, b = zp.infer(obs(seed, seq=seed)), hp.infer(obs(seed, seq=seed))
+        assert a.seq == seed and a.names == b.names
+        np.testing.assert_allclose(a.actions, b.actions, rtol=1e-6)
+    with pytest.raises(InputError, match="state has 3 values"):
+        zp.infer(Observation(obs(1).images, np.zeros(3), obs(1).intrinsics))
+    hp.close()
+
+
+def test_many_robots_at_once_each_get_their_answer(session: zenoh.Session) -> None:
+    pols = [ZenohPolicy(session, f"arm{i}", timeout=5.0, image_encoding="png") for i in range(8)]
+    single = [p.infer(obs(i, seq=i)).actions for i, p in enumerate(pols)]
+
+    def run(i: int) -> list[tuple[int, np.ndarray]]:
+        return [(c.seq, c.actions) for c in (pols[i].infer(obs(i, seq=100 * i + k)) for k in range(5))]
+
+    with ThreadPoolExecutor(8) as ex:
+        results = list(ex.map(run, range(8)))
+    for i, res in enumerate(results):
+        assert [s for s, _ in res] == [100 * i + k for k in range(5)]
+        for _, a in res:
+            np.testing.assert_allclose(a, single[i], rtol=1e-5, atol=1e-5)
+
+
+def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> None:
+    got: list[bytes] = []
+    done = threading.Event()
+
+    def on_actions(sample: zenoh.Sample) -> None:
+        got.append(sample.payload.to_bytes())
+        if message_kind(got[-1]) == "actions" and decode_actions(got[-1])[0].seq == 49:
+            done.set()
+
+    sub = session.declare_subscriber("nr3d/armf/actions", on_actions)
+    pub = session.declare_publisher("nr3d/armf/frame")
+    time.sleep(0.3)
+    frames = [frame(4, seq) for seq in range(50)]
+    for f in frames:  # a burst: the service may skip frames but must answer the newest
+        pub.put(f)
+    assert done.wait(10), f"no answer for the last frame; got {len(got)} messages"
+    seqs = [decode_actions(m)[0].seq for m in got if message_kind(m) == "actions"]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs) and seqs[-1] == 49
+    assert 1 <= len(seqs) <= 50
+    sub.undeclare()
+    pub.undeclare()
+
+
+def test_stale_and_malformed_messages_get_error_replies(session: zenoh.Session, server: Server) -> None:
+    before = server.metrics()
+    errors: list[bytes] = []
+    sub = session.declare_subscriber("nr3d/arms/actions", lambda s: errors.append(s.payload.to_bytes()))
+    time.sleep(0.3)
+    old = frame(1, 7, stamp=now_ns() - 5 * 10**9)
+    session.put("nr3d/arms/frame", old)
+    session.put("nr3d/arms/frame", b"garbage, not a frame")
+    deadline = time.monotonic() + 5
+    while len(errors) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    codes = sorted(decode_error(m).code for m in errors)
+    assert codes == ["bad_request", "stale"]
+    assert any(decode_error(m).seq == 7 and "ms old" in decode_error(m).message for m in errors)
+
+    def ask(payload: bytes) -> bytes:
+        reply = session.get(
+            "nr3d/armq/act", payload=payload, consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0
+        ).recv()
+        return reply.ok.payload.to_bytes()
+
+    for payload, code, msg in [
+        (b"", "bad_request", "too short"),
+        (b"NR3D\x07" + bytes(20), "bad_request", "version 7"),
+        (frame(1, 8, robot="someone-else"), "bad_request", "does not match"),
+        (old, "stale", "ms old"),
+    ]:
+        e = decode_error(ask(payload))
+        assert (e.code, msg in e.message) == (code, True), e
+    zp = ZenohPolicy(session, "armq", timeout=5.0)
+    with pytest.raises(TransportError, match="stale"):
+        zp.infer(Observation(obs(1).images, obs(1).state, obs(1).intrinsics, stamp_ns=now_ns() - 10**10))
+    assert zp.infer(obs(2, seq=3)).seq == 3  # still serving
+    after = server.metrics()
+    assert (
+        metric_value(after, "nr3d_stale_frames_dropped_total")
+        - metric_value(before, "nr3d_stale_frames_dropped_total")
+        == 3
+    )
+    assert metric_value(after, "nr3d_zenoh_errors_total", code="bad_request") >= 4
+    assert metric_value(after, "nr3d_zenoh_messages_total", kind="act") >= 5
+    assert load_json(server.url + "/readyz")["zenoh"] is True
+    sub.undeclare()
+
+
+def test_no_service_is_a_transport_error_not_a_hang() -> None:
+    lonely = open_session(build_zenoh_config("peer"))
+    try:
+        with pytest.raises(TransportError, match="no answer on nr3d/x/act"):
+            ZenohPolicy(lonely, "x", timeout=0.5).infer(obs(0))
+        with pytest.raises(InputError, match="one non-empty key segment"):
+            ZenohPolicy(lonely, "a/b")
+    finally:
+        lonely.close()
