@@ -281,19 +281,35 @@ class ObservationBuilder:
 
 def encode_observation(obs: Observation, robot_id: str, jpeg_quality: int = 90) -> bytes:
     """A protocol frame message: JPEG per camera, state, intrinsics, the capture stamp and sequence number."""
-    ims = []
-    for name, rgb in obs.images.items():
-        ok, buf = cv2.imencode(
-            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
-        )
-        if not ok:
-            raise TransportError(f"camera {name!r}: JPEG encoding failed for an image of shape {rgb.shape}")
-        ims.append(protocol.EncodedImage(name, "jpeg", buf.tobytes(), rgb.shape[0], rgb.shape[1]))
-    msg = protocol.FrameMessage(robot_id, obs.seq, obs.stamp_ns, ims, obs.state, obs.intrinsics)
-    return protocol.encode_frame(msg)
+    from nr3d_serve.remote import observation_to_frame  # the service's own codec: one wire format
+
+    return protocol.encode_frame(observation_to_frame(obs, robot_id, "jpeg", jpeg_quality))
 
 
 # --- Zenoh plumbing on the robot side ---------------------------------------------------------------------------
+
+
+def robot_zenoh_config(
+    connect: str | Sequence[str] | None,
+    mode: str = "client",
+    config_file: str | None = None,
+    retry_max_ms: int = 500,
+) -> Any:
+    """The service's zenoh config builder, plus a short reconnect backoff for robots.
+
+    Zenoh's default backoff grows to seconds, so after a service restart a robot would hold for seconds
+    longer than needed; a lost link on a robot is worth retrying every ``retry_max_ms`` (a tiny TCP SYN).
+    """
+    from nr3d_serve.zenoh_config import _insert, build_zenoh_config
+
+    conf = build_zenoh_config(mode, connect=connect, config_file=config_file)
+    init = max(50, min(100, retry_max_ms))
+    _insert(
+        conf,
+        "connect/retry",
+        {"period_init_ms": init, "period_max_ms": retry_max_ms, "period_increase_factor": 1.5},
+    )
+    return conf
 
 
 class StateListener:
@@ -492,21 +508,18 @@ def _load_intrinsics(path: str | None) -> dict[str, np.ndarray]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``nr3d-camera``: returns 0 after ``--duration``/Ctrl-C, 2 on a configuration or connection error."""
-    from nr3d_serve.remote import ZenohPolicy
-
     from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
-    from nr3d_serve.zenoh_config import build_zenoh_config, open_session
+    from nr3d_serve.remote import ZenohPolicy
+    from nr3d_serve.zenoh_config import open_session
 
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     sources: list[FrameSource] = []
     session = None
     try:
-        conf = build_zenoh_config(
-            args.zenoh_mode, connect=args.zenoh_connect or None, config_file=args.zenoh_config
-        )
+        conf = robot_zenoh_config(args.zenoh_connect or None, args.zenoh_mode, args.zenoh_config)
         session = open_session(conf)
-        remote = ZenohPolicy(session, args.robot_id, timeout_s=args.timeout)
+        remote = ZenohPolicy(session, args.robot_id, timeout=args.timeout)
         spec = remote.spec
         given = _load_intrinsics(args.intrinsics)
         for cam, src in zip(spec.cameras, args.source, strict=False):
@@ -574,6 +587,7 @@ __all__ = [
     "encode_observation",
     "main",
     "open_source",
+    "robot_zenoh_config",
     "source_kind",
 ]
 

@@ -175,6 +175,7 @@ class ChunkExecutor:
         self._inflight = threading.Event()
         self._worker: threading.Thread | None = None
         self._retry_after_ns = 0
+        self._failing = 0  # consecutive failed requests (logged once per run of failures)
         self._t0_ns: int | None = None  # wall time of tick 0: ticks are t0 + k * period
         self._tick = 0
         self._running = False
@@ -290,17 +291,26 @@ class ChunkExecutor:
             chunk = self.policy.infer(obs)
             self.add_chunk(chunk, obs.stamp_ns)
         except Nr3dError as e:  # camera stopped, link down, service refused: no chunk, hold, retry later
-            self.stats.request_errors += 1
-            self.stats.last_error = f"{type(e).__name__}: {e}"
-            self._retry_after_ns = self._clock_ns() + round(self.config.request_retry_s * 1e9)
-            log.warning("executor: no chunk (%s)", self.stats.last_error)
+            self._failed(e, expected=True)
         except Exception as e:  # a bug below us must not kill the worker silently: report and hold
-            self.stats.request_errors += 1
-            self.stats.last_error = f"{type(e).__name__}: {e}"
-            self._retry_after_ns = self._clock_ns() + round(self.config.request_retry_s * 1e9)
-            log.exception("executor: request failed unexpectedly")
+            self._failed(e, expected=False)
+        else:
+            if self._failing:
+                log.warning("executor: chunks again after %d failed requests", self._failing)
+                self._failing = 0
         finally:
             self._inflight.clear()
+
+    def _failed(self, e: Exception, expected: bool) -> None:
+        self.stats.request_errors += 1
+        self.stats.last_error = f"{type(e).__name__}: {e}"
+        self._retry_after_ns = self._clock_ns() + round(self.config.request_retry_s * 1e9)
+        if not expected:
+            log.error("executor: request failed unexpectedly: %s", self.stats.last_error, exc_info=e)
+        elif self._failing == 0:  # report the first failure of a run of them, not every retry
+            log.warning("executor: no chunk, holding (%s); retrying every %.2f s", self.stats.last_error,
+                        self.config.request_retry_s)  # fmt: skip
+        self._failing += 1
 
     # --- one control tick -----------------------------------------------------------------------------------
 
@@ -335,14 +345,14 @@ class ChunkExecutor:
             and self.remaining_ticks(k + 1) <= self.config.request_threshold * self.chunk_ticks
         ):
             self._request()
-        if self._on_tick is not None:
-            self._on_tick()
-        with self._lock:
-            self._tick += 1
         self.stats.ticks += 1
         self.stats.late_ms.append(late_ms)
         if len(self.records) < self._keep_records:
             self.records.append(rec)
+        if self._on_tick is not None:
+            self._on_tick()
+        with self._lock:
+            self._tick += 1
         return rec
 
     # --- the real-time ticker -------------------------------------------------------------------------------

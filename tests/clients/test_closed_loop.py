@@ -1,0 +1,229 @@
+"""Closed loop with real parts: uvicorn service subprocess (tiny exported policy, Zenoh on loopback) -> sim
+cameras -> frames -> chunks -> executor -> Bridge -> python-can virtual bus -> SimMotorBank -> MuJoCo arm.
+
+Covers: the served policy moves the arm the way its actions say; a camera that stops makes the arm hold; the
+service killed and restarted mid-episode (the arm holds on the last target, never runs a stale chunk, and
+resumes); ``nr3d-sim eval`` over HTTP prints its episode lines and the summary JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from nr3d_clients.camera import robot_zenoh_config
+from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
+from nr3d_clients.robot import SimRobot, SimRobotConfig
+from nr3d_clients.sim.tasks import episode_seed
+
+from nr3d_serve.remote import ZenohPolicy
+from nr3d_serve.zenoh_config import open_session
+
+MAX_AGE_S = 0.5
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """``uvicorn nr3d_serve.app:app`` as a subprocess, HTTP and Zenoh on fixed loopback ports (restartable)."""
+
+    def __init__(self, model: Path, log_path: Path) -> None:
+        self.model, self.log_path = model, log_path
+        self.http_port, self.zenoh_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout_s: float = 60.0) -> None:
+        env = dict(os.environ, NR3D_MODEL=str(self.model), NR3D_ZENOH_LISTEN=self.endpoint, NR3D_THREADS="1")
+        env["NR3D_ZENOH_MODE"] = "peer"
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "uvicorn",
+                    "nr3d_serve.app:app",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(self.http_port),
+                    "--log-level",
+                    "warning",
+                ],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(
+                    f"service exited with {self.proc.returncode}: {self.log_path.read_text()[-2000:]}"
+                )
+            try:
+                with urllib.request.urlopen(self.url + "/readyz", timeout=1.0) as r:
+                    if r.status == 200:
+                        return
+            except OSError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"service not ready within {timeout_s} s: {self.log_path.read_text()[-2000:]}")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)  # a crash, not a graceful shutdown
+            self.proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def service(tiny_onnx, tmp_path_factory):
+    svc = Service(Path(tiny_onnx), tmp_path_factory.mktemp("svc") / "service.log")
+    svc.start()
+    yield svc
+    svc.kill()
+
+
+@pytest.fixture(scope="module")
+def session(service):
+    s = open_session(robot_zenoh_config(service.endpoint))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def robot(session):
+    spec = ZenohPolicy(session, "sim0", timeout=2.0).spec
+    # a long watchdog disable: during the service outage below the arm must hold, not go limp
+    r = SimRobot(spec, SimRobotConfig(task="touch_cube", bridge_overrides={"watchdog_disable_s": 30.0}))
+    yield r
+    r.close()
+
+
+def test_served_policy_moves_the_arm_and_a_stopped_camera_holds_it(session, robot):
+    policy = ZenohPolicy(session, "sim0", timeout=1.0)
+    robot.reset(seed=episode_seed("eval", 0))
+    q0 = robot.joint_positions()
+    ex = ChunkExecutor(
+        policy,
+        robot.observe,
+        robot.send_target,
+        ExecutorConfig(merge="latest", max_frame_age_s=MAX_AGE_S, request_retry_s=0.05),
+        hold=robot.hold,
+        on_tick=robot.tick,
+    )
+    stats = ex.run(duration_s=2.5)
+    assert stats.chunks >= 3 and stats.executed_ticks >= 30, stats.summary()
+    executed = [r for r in ex.records if r.action is not None]
+    assert max(r.frame_age_ms for r in executed) <= MAX_AGE_S * 1e3
+    # the arm moved the way the policy's targets say, on the joints the policy asked to move
+    target = np.clip(robot.last_target, robot.bridge_config.safety.joint_limits.lower,
+                     robot.bridge_config.safety.joint_limits.upper)  # fmt: skip
+    q1 = robot.joint_positions()
+    asked = np.abs(target - q0) > 0.1
+    assert asked.any(), f"the policy asked for no motion: target {target}, start {q0}"
+    moved = q1 - q0
+    assert np.all(np.sign(moved[asked]) == np.sign((target - q0)[asked])), (q0, q1, target)
+    assert np.all(np.abs(moved[asked]) > 0.05), (q0, q1, target)
+
+    # the camera stops delivering: no more requests succeed, the plan runs out, the arm holds still
+    robot.sources[0].failed = "unplugged"
+    ex.run(duration_s=MAX_AGE_S + 0.3)  # let the last chunk expire
+    n_sent, held = robot.targets_sent, robot.commanded()
+    q_hold = robot.joint_positions()
+    ex.run(duration_s=1.0)
+    assert robot.targets_sent == n_sent  # no target from a stale chunk
+    np.testing.assert_array_equal(robot.commanded(), held)
+    assert np.max(np.abs(robot.joint_positions() - q_hold)) < 0.03
+    assert "camera" in ex.stats.last_error and "unplugged" in ex.stats.last_error
+    robot.sources[0].failed = None
+    ex.run(duration_s=1.0)
+    assert robot.targets_sent > n_sent  # frames again -> chunks again
+    robot.stop()
+
+
+def test_service_killed_and_restarted_mid_episode_holds_then_resumes(service, session, robot):
+    policy = ZenohPolicy(session, "sim0", timeout=0.5)
+    robot.reset(seed=episode_seed("eval", 1))
+    log: list[tuple[float, object, np.ndarray | None, np.ndarray]] = []
+
+    def on_tick() -> None:  # one bridge cycle, then record: time, this tick's record, commanded, measured
+        robot.tick()
+        log.append((time.monotonic(), ex.records[-1], robot.commanded(), robot.joint_positions()))
+
+    ex = ChunkExecutor(
+        policy,
+        robot.observe,
+        robot.send_target,
+        ExecutorConfig(merge="weighted", max_frame_age_s=MAX_AGE_S, request_retry_s=0.05),
+        hold=robot.hold,
+        on_tick=on_tick,
+    )
+    ex.start()
+    try:
+        time.sleep(1.5)
+        assert ex.stats.executed_ticks > 10, ex.stats.summary()
+        t_kill = time.monotonic()
+        service.kill()
+        time.sleep(2.0)
+        t_restart = time.monotonic()
+        service.start()
+        t_ready = time.monotonic()
+        time.sleep(2.5)
+    finally:
+        ex.stop()
+        robot.stop()
+    executed = [rec for _, rec, _, _ in log if rec.action is not None]
+    # never a stale chunk: every executed action came from a frame at most MAX_AGE old
+    assert max(r.frame_age_ms for r in executed) <= MAX_AGE_S * 1e3
+    # while the service is down (after the last chunk expired): nothing executed, targets unchanged, arm still
+    down = [row for row in log if t_kill + MAX_AGE_S + 0.1 < row[0] < t_restart]
+    assert len(down) >= 30
+    assert all(rec.action is None for _, rec, _, _ in down)
+    cmds = np.stack([c for _, _, c, _ in down])
+    assert np.all(cmds == cmds[0]), "the bridge's commanded position changed while the service was down"
+    qs = np.stack([q for _, _, _, q in down])
+    assert np.max(np.abs(qs - qs[0])) < 0.03, "the arm moved while it should hold"
+    # ... and once the service is back, fresh chunks run again
+    after = [rec for t, rec, _, _ in log if t > t_ready and rec.action is not None]
+    assert len(after) >= 20, f"{len(after)} ticks executed after the restart"
+    assert ex.stats.request_errors >= 1
+
+
+def test_sim_eval_cli_over_http_prints_episodes_and_summary(service, capsys):
+    from nr3d_clients.sim.evaluate import main
+
+    rc = main(["--task", "touch_cube", "--episodes", "1", "--seed", "3", "--http", service.url,
+               "--time-limit", "1.5", "--robot-id", "sim1"])  # fmt: skip
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0, out
+    assert out[0].startswith("episode 1/1 seed ")
+    summary = json.loads(out[-1])
+    assert summary["task"] == "touch_cube" and summary["episodes"] == 1 and summary["seed"] == 3
+    assert summary["successes"] in (0, 1) and summary["success_rate"] == summary["successes"]
+    figures = dict(kv.split("=") for kv in out[0].split(": ", 1)[1].split()[1:])
+    assert int(figures["chunks"]) >= 3  # the policy was really asked, over HTTP
+
+
+def test_sim_eval_cli_reports_an_unreachable_service(capsys):
+    from nr3d_clients.sim.evaluate import main
+
+    rc = main(["--task", "touch_cube", "--episodes", "1", "--http", f"http://127.0.0.1:{free_port()}"])
+    assert rc == 2
+    assert "nr3d-sim eval:" in capsys.readouterr().err
