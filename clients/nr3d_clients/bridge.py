@@ -41,7 +41,8 @@ from nr3d_clients.arm_config import (
 from nr3d_clients.motors import mit
 from nr3d_clients.motors.base import MotorBus, MotorFeedback, get_protocol
 from nr3d_serve import protocol
-from nr3d_serve.errors import ConfigError, MotorError, Nr3dError, ProtocolError, SafetyError
+from nr3d_serve.errors import ConfigError, MotorError, Nr3dError, ProtocolError, SafetyError, TransportError
+from nr3d_serve.zenoh_config import build_zenoh_config
 
 log = logging.getLogger("nr3d.bridge")
 
@@ -494,21 +495,14 @@ class Bridge:
 # --- Zenoh ---------------------------------------------------------------------------------------------------
 
 
-def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), mode: str = "peer") -> Any:
-    """A zenoh 1.x config: explicit endpoints, multicast scouting off (a robot LAN should not be guessed at)."""
-    # TODO(service): switch to nr3d_serve.zenoh_config once it lands, so every program shares one builder.
-    import zenoh
-
-    if mode not in ("peer", "client", "router"):
-        raise ConfigError(f"zenoh mode {mode!r} unknown; expected 'peer', 'client' or 'router'")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return conf
+def zenoh_config(
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    mode: str = "peer",
+    config_file: str | None = None,
+) -> Any:
+    """A zenoh 1.x config with explicit endpoints and multicast scouting off (the project's one builder)."""
+    return build_zenoh_config(mode=mode, listen=list(listen), connect=list(connect), config_file=config_file)
 
 
 class BridgeNode:
@@ -604,6 +598,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on (repeatable)")
     p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
+    p.add_argument("--zenoh-config", help="JSON5 zenoh config file (TLS, auth, ACL); flags override its keys")
     p.add_argument("--interface", help="python-can interface (socketcan, slcan, gs_usb, pcan, virtual, ...)")
     p.add_argument("--channel", help="CAN channel (can0, /dev/ttyACM0, ...)")
     p.add_argument("--bitrate", type=int, help="bit/s (default 1000000)")
@@ -628,10 +623,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     import zenoh
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     try:
+        zconf = zenoh_config(args.zenoh_connect, args.zenoh_listen, args.zenoh_mode, args.zenoh_config)
         bridge = Bridge(cfg)
     except Nr3dError as e:
         print(f"nr3d-bridge: {e}", file=sys.stderr)
@@ -641,8 +634,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info(
             "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)
         )
-        with zenoh.open(zenoh_config(args.zenoh_connect, args.zenoh_listen, args.zenoh_mode)) as session:
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        try:
+            session = zenoh.open(zconf)
+        except Exception as e:  # zenoh raises its own ZError: report it as a transport failure
+            raise TransportError(f"cannot open the zenoh session: {e}") from e
+        with session:
             node = BridgeNode(bridge, session, args.robot_id)
+            log.info(
+                "serving nr3d/%s/{target,estop} -> nr3d/%s/state at %g Hz",
+                args.robot_id,
+                args.robot_id,
+                cfg.control_hz,
+            )
             try:
                 node.run(stop)
             finally:
