@@ -287,6 +287,8 @@ def build_mjcf(config: ArmSceneConfig | None = None) -> str:
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" width="256"
              height="256"/>
     <material name="table" texture="grid" texrepeat="8 8"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.75 0.8 0.85" rgb2="0.35 0.38 0.42" width="64"
+             height="64"/>
   </asset>
   <worldbody>
     <light pos="0.3 0.5 1.2" dir="-0.25 -0.4 -1" diffuse="0.7 0.7 0.7"/>

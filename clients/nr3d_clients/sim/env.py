@@ -137,18 +137,32 @@ class KochSim:
             if model is not self.model:
                 self._close_renderers()
                 self.model = model
+                t_prev = 0.0 if self.data is None else float(self.data.time)
                 self.data = mujoco.MjData(model)
+                self.data.time = t_prev
                 self._qadr = np.array([model.joint(n).qposadr[0] for n in JOINT_NAMES])
                 self._vadr = np.array([model.joint(n).dofadr[0] for n in JOINT_NAMES])
                 self._act = np.array([model.actuator(n).id for n in JOINT_NAMES])
+            # Sim time keeps running across resets: the motor firmware and a bridge clocked by it never see time
+            # go backwards (their timeouts and target stamps compare against it).
+            t_prev = float(self.data.time)
             mujoco.mj_resetData(self.model, self.data)
+            self.data.time = t_prev
+            self.episode_start_s = t_prev
             self.data.qpos[self._qadr] = HOME_Q
             self.task_name = t.name
             self.task_info = t.place_objects(self, np.random.default_rng(seed))
             mujoco.mj_forward(self.model, self.data)
             if isinstance(self.torque_source, PDTorqueSource):
                 self.torque_source.target = None
+            self._report_teleport()
             return dict(self.task_info)
+
+    def _report_teleport(self) -> None:
+        # The encoders see a teleported arm at once: without this the motor firmware would report (and a bridge
+        # starting now would hold) the pose from before the reset.
+        q, qd = self.data.qpos[self._qadr].copy(), self.data.qvel[self._vadr].copy()
+        self.torque_source.update_measurement(q, qd, np.zeros_like(q))
 
     def step(self, dt: float) -> None:
         """Advance physics by ``dt`` seconds in substeps of the model timestep, asking the torque source each one."""
@@ -169,8 +183,12 @@ class KochSim:
                 )
 
     def clock(self) -> float:
-        """Simulated time (s) since reset: the motor firmware's clock in lockstep runs."""
+        """Simulated time (s), monotonic across resets: the motor firmware's (and a lockstep bridge's) clock."""
         return float(self.data.time)
+
+    def episode_time(self) -> float:
+        """Simulated seconds since the last reset."""
+        return float(self.data.time) - self.episode_start_s
 
     # ---------------------------------------------------------------- state
     def joint_positions(self) -> np.ndarray:
@@ -187,6 +205,7 @@ class KochSim:
             self.data.qpos[self._qadr] = q
             self.data.qvel[self._vadr] = 0.0
             mujoco.mj_forward(self.model, self.data)
+            self._report_teleport()
 
     def tool_position(self) -> np.ndarray:
         with self.lock:

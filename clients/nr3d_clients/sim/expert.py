@@ -167,7 +167,7 @@ class ScriptedExpert:
         sim: KochSim,
         waypoints: Sequence[Waypoint],
         control_hz: float = CONTROL_HZ,
-        max_joint_speed: float = 2.0,
+        max_joint_speed: float = 1.8,
     ) -> None:
         if not waypoints:
             raise ConfigError("scripted expert: no waypoints")
