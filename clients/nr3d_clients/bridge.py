@@ -70,8 +70,11 @@ class JointState:
 
     @property
     def status_word(self) -> str:
-        """One string for the wire: the mode, then the latest fault if any."""
-        return f"{self.mode}: {self.faults[-1]}" if self.faults else self.mode
+        """One string for the wire: the mode, then the first fault (the cause) and how many followed."""
+        if not self.faults:
+            return self.mode
+        more = f" (+{len(self.faults) - 1} more)" if len(self.faults) > 1 else ""
+        return f"{self.mode}: {self.faults[0]}{more}"
 
     def to_message(self, robot_id: str, seq: int = 0) -> protocol.JointsMessage:
         return protocol.JointsMessage(

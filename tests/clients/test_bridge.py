@@ -243,6 +243,17 @@ def test_a_motor_that_stops_answering_mid_run_stops_the_arm(arm):
     assert [s for n, s in zip(NAMES, _statuses(arm), strict=True) if n != "wrist_roll"] == [0] * 5
 
 
+def test_a_can_bus_error_stops_the_arm_and_reports(arm):
+    arm.bridge.start()
+    arm.cycle(2)
+    arm.buses[1].shutdown()  # the adapter goes away under the bridge
+    with pytest.raises(MotorError, match="CAN"):
+        arm.cycle()
+    st = arm.bridge.state
+    assert st.mode == "fault" and "CAN bus error" in st.status_word
+    assert arm.bridge.set_target(Q0) is False
+
+
 def test_a_silent_motor_at_start_is_named_and_nothing_is_enabled(arm):
     arm.bank.set_silent("wrist_flex")
     with pytest.raises(MotorError, match=r"'wrist_flex' \(can_id 0x4, reply id 0x14") as e:

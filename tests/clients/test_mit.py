@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import math
 
+import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nr3d_clients.motors import mit
-from nr3d_clients.motors.base import PROTOCOLS, MotorSpec, get_protocol
+from nr3d_clients.motors.base import PROTOCOLS, MotorBus, MotorSpec, get_protocol
 
 from nr3d_serve.errors import ConfigError, ProtocolError, SafetyError
 
@@ -143,3 +146,54 @@ def test_protocol_registry_is_explicit_and_motor_specs_validate():
         MotorSpec("elbow", 3, 3)
     with pytest.raises(SafetyError, match="-1"):
         mit.MitLimits(t_max=-1)
+
+
+def test_motor_bus_routes_replies_by_master_id_and_damiao_id_nibble():
+    host = can.Bus(interface="virtual", channel="mit-routing", ignore_config=True)
+    motor_side = can.Bus(interface="virtual", channel="mit-routing", ignore_config=True)
+    try:
+        # Two Damiao motors sharing master id 0 (told apart by the id nibble) and one CubeMars motor.
+        mb = MotorBus(
+            host,
+            [MotorSpec("a", 1, 0x00), MotorSpec("b", 2, 0x00), MotorSpec("c", 3, 0x23, protocol="cubemars")],
+        )
+        assert mb.command("a", mit.MitCommand(p=20.0)) == ("p",)  # clamped and reported
+        sent = motor_side.recv(timeout=1)
+        assert sent.arbitration_id == 1 and bytes(sent.data[:2]) == b"\xff\xff"
+        replies = [
+            (0x00, bytes([0x12, 0x8A, 0x3D, 0x80, 0x08, 0x00, 30, 30])),  # motor 2, enabled, p ~ 1.0
+            (0x00, bytes([0x01, 0x7F, 0xFF, 0x80, 0x08, 0x00, 30, 30])),  # motor 1, disabled, p ~ 0
+            (0x23, bytes([0x03, 0x00, 0x00, 0x80, 0x08, 0x00])),  # cubemars motor 3, p = -12.5
+            (0x23, bytes([0x03, 0x00])),  # truncated: counted, not used
+        ]
+        for arb, data in replies:
+            motor_side.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        fb = mb.collect(["a", "b", "c"], 1.0)
+        fb.update(mb.drain())
+        assert fb["a"].status == mit.STATUS_DISABLED and fb["a"].position == pytest.approx(0.0, abs=1e-3)
+        assert fb["b"].status == mit.STATUS_ENABLED and fb["b"].position == pytest.approx(1.0, abs=1e-3)
+        assert fb["c"].status is None and fb["c"].position == pytest.approx(-12.5)
+        assert mb.bad_replies == 1 and "at least 6 bytes" in mb.last_bad_reply
+    finally:
+        host.shutdown()
+        motor_side.shutdown()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    p=st.floats(-1e6, 1e6, allow_nan=False),
+    v=st.floats(-1e3, 1e3, allow_nan=False),
+    kp=st.floats(-10, 1e3, allow_nan=False),
+    tau=st.floats(-50, 50, allow_nan=False),
+)
+def test_any_finite_command_encodes_to_its_clamped_value(p, v, kp, tau):
+    data, clamped = mit.pack_command(mit.MitCommand(p=p, v=v, kp=kp, kd=0.1, tau=tau), LIM)
+    back = mit.unpack_command(data, LIM)
+    for name, x, lo, hi, back_x, bits in (
+        ("p", p, -12.5, 12.5, back.p, 16),
+        ("v", v, -30, 30, back.v, 12),
+        ("kp", kp, 0, 500, back.kp, 12),
+        ("tau", tau, -10, 10, back.tau, 12),
+    ):
+        assert (name in clamped) == (not lo <= x <= hi)
+        assert abs(back_x - min(max(x, lo), hi)) <= (hi - lo) / (2**bits - 1) + 1e-9
