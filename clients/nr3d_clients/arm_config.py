@@ -186,6 +186,11 @@ class BridgeConfig:
                 raise SafetyError(
                     f"bridge: joint {m.name!r} range [{lo}, {hi}] exceeds the motor's P_MAX {m.p_max}"
                 )
+            if self.safety.trip_velocity >= m.v_max:  # replies saturate at V_MAX: the trip could never fire
+                raise SafetyError(
+                    f"bridge: trip_velocity={self.safety.trip_velocity!r} must be below motor {m.name!r}'s "
+                    f"V_MAX {m.v_max} (its replies cannot report faster)"
+                )
         for k in ("control_hz", "reply_timeout_s", "start_timeout_s"):  # settings, not safety limits
             try:
                 _positive("bridge", k, getattr(self, k))

@@ -231,8 +231,12 @@ class Bridge:
             raise SafetyError(
                 f"target {arr.tolist()!r} refused: expected {self._n} finite joint positions {self.names}"
             )
+        if stamp_s is not None and not math.isfinite(stamp_s):
+            raise SafetyError(
+                f"target stamp_s={stamp_s!r} refused: expected a finite time on the bridge's clock"
+            )
         now = self.clock()
-        stamp = now if stamp_s is None else min(float(stamp_s), now)
+        stamp = now if stamp_s is None else min(float(stamp_s), now)  # a stamp from the future counts as now
         with self._lock:
             reason = ""
             if self._mode in LATCHED:

@@ -204,6 +204,8 @@ def test_stale_and_garbage_targets_are_ignored_and_never_move_the_arm(arm):
     for bad in ([0.0] * 5, [math.nan] * 6, [0.0, 0.0, math.inf, 0, 0, 0], "spam"):
         with pytest.raises(SafetyError, match=r"refused|not a list"):
             arm.bridge.set_target(bad)
+    with pytest.raises(SafetyError, match="stamp_s=nan"):
+        arm.bridge.set_target(Q0, stamp_s=math.nan)
     assert arm.bridge.set_target(Q0 + 0.05, stamp_s=arm.t) is True
     assert arm.bridge.set_target(Q0 + 0.5, stamp_s=arm.t - 0.1) is False  # out of order
     assert arm.bridge.rejected_targets == 2
@@ -307,6 +309,8 @@ def test_invalid_gains_ranges_and_watchdog_order_are_refused():
         JointLimits((1.0,), (0.5,))
     with pytest.raises(SafetyError, match="must exceed watchdog_hold_s"):
         SafetyConfig(JointLimits((0.0,), (1.0,)), watchdog_hold_s=2.0, watchdog_disable_s=1.0)
+    with pytest.raises(SafetyError, match=r"trip_velocity=40\.0 must be below motor 'shoulder_pan'"):
+        koch_bridge_config(trip_velocity=40.0)
     with pytest.raises(ConfigError, match="control_hz=-30"):
         koch_bridge_config(control_hz=-30)
 
