@@ -1,0 +1,129 @@
+"""Tasks (seeded layouts, success checks, splits), the scripted expert, and the gripper holding a cube."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from nr3d_clients.sim.arm_model import CUBE_HALF, GRIPPER_CLOSED, GRIPPER_OPEN
+from nr3d_clients.sim.env import KochSim, PDTorqueSource
+from nr3d_clients.sim.expert import IKSolver, jaw_yaw_for, top_down_rotation
+from nr3d_clients.sim.recorder import PDDrive, run_expert_episode
+from nr3d_clients.sim.tasks import EVAL_SEED_OFFSET, TASKS, arm_azimuth, episode_seed, get_task
+
+from nr3d_serve.errors import ConfigError
+
+TASK_OBJECTS = {"touch_cube": "cube", "stack_cube": "cube", "place_in_bin": "eraser"}
+
+
+@pytest.fixture(scope="module")
+def sims():
+    out = {t: KochSim(t, image_size=(32, 40)) for t in TASKS}
+    yield out
+    for s in out.values():
+        s.close()
+
+
+def _layout(sim: KochSim) -> np.ndarray:
+    names = [sim.model.body(i).name for i in range(sim.model.nbody)]
+    return np.concatenate([sim.object_pose(n)[0] for n in names if n in ("cube", "block", "eraser", "bin")])
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_reset_is_reproducible_per_seed_and_differs_across_seeds(sims, task):
+    sim = sims[task]
+    a = (sim.reset(task, 7), _layout(sim))
+    sim.step(0.2)  # whatever happened in between
+    b = (sim.reset(task, 7), _layout(sim))
+    sim.reset(task, 8)
+    c = _layout(sim)
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    assert np.abs(a[1] - c).max() > 0.005
+    assert not get_task(task).success(sim)  # nothing is solved at reset
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_layouts_rest_on_the_table_and_clear_of_the_arm(sims, task):
+    sim = sims[task]
+    for seed in range(10):
+        sim.reset(task, seed)
+        before = _layout(sim)
+        sim.step(0.3)  # an object placed inside another (or the base) would be thrown out
+        np.testing.assert_allclose(_layout(sim), before, atol=2e-3)
+
+
+def test_eval_split_uses_seeds_disjoint_from_training():
+    train = {episode_seed("train", i) for i in range(500)}
+    ev = {episode_seed("eval", i) for i in range(500)}
+    assert not train & ev and min(ev) >= EVAL_SEED_OFFSET
+    with pytest.raises(ConfigError, match="split"):
+        episode_seed("test", 0)
+    with pytest.raises(ConfigError, match="unknown task 'juggle'"):
+        get_task("juggle")
+
+
+def test_time_limits_convert_to_control_ticks():
+    assert get_task("touch_cube").max_ticks(30.0) == round(get_task("touch_cube").time_limit_s * 30)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_scripted_expert_succeeds(sims, task):
+    sim = sims[task]
+    drive = PDDrive(sim)
+    for seed in (0, 1):
+        sim.reset(task, seed)
+        assert run_expert_episode(sim, drive), f"{task} seed {seed}"
+
+
+def test_success_requires_the_goal_not_just_any_motion(sims):
+    # Stack: the cube lifted and dropped next to the block is not a stack.
+    sim = sims["stack_cube"]
+    sim.reset("stack_cube", 3)
+    block, _ = sim.object_pose("block")
+    adr = sim.model.joint("cube_free").qposadr[0]
+    sim.data.qpos[adr : adr + 3] = [block[0] + 0.12, block[1], CUBE_HALF]
+    sim.set_joint_positions(np.zeros(6))
+    sim.step(0.1)
+    assert not get_task("stack_cube").success(sim)
+    sim.data.qpos[adr : adr + 3] = [block[0], block[1], 2 * block[2] + CUBE_HALF + 0.001]
+    sim.set_joint_positions(np.zeros(6))
+    sim.step(0.3)
+    assert get_task("stack_cube").success(sim)
+
+
+def _grasp_and_lift(grip_while_lifting: float) -> tuple[float, float]:
+    src = PDTorqueSource()
+    sim = KochSim("touch_cube", image_size=(32, 40), torque_source=src)
+    sim.reset("touch_cube", 2)
+    cube, _ = sim.object_pose("cube")
+    ik = IKSolver(sim.model)
+    rot = top_down_rotation(jaw_yaw_for(0.0, arm_azimuth(cube)))
+    q = sim.joint_positions()
+
+    def go(z: float, grip: float, seconds: float) -> None:
+        nonlocal q
+        q, err = ik.solve(np.array([cube[0], cube[1], z]), rot, q)
+        assert err < 0.005
+        q[5] = grip
+        src.set_target(q)
+        sim.step(seconds)
+
+    adr = sim.model.joint("cube_free").qposadr[0]
+    sim.data.qpos[adr + 3 : adr + 7] = [1, 0, 0, 0]  # square to the jaws
+    go(0.08, GRIPPER_OPEN, 1.0)
+    go(CUBE_HALF, GRIPPER_OPEN, 1.0)
+    go(CUBE_HALF, GRIPPER_CLOSED, 0.6)
+    go(0.08, grip_while_lifting, 1.0)
+    sim.step(2.0)  # hold it up there
+    z_cube = float(sim.object_pose("cube")[0][2])
+    z_tool = float(sim.tool_position()[2])
+    sim.close()
+    return z_cube, z_tool
+
+
+def test_gripper_holds_a_lifted_cube():
+    z_cube, z_tool = _grasp_and_lift(GRIPPER_CLOSED)
+    assert z_cube > 0.06 and abs(z_cube - z_tool) < 0.015
+    # Control: opening the jaws before lifting leaves the cube on the table.
+    z_cube_open, _ = _grasp_and_lift(GRIPPER_OPEN)
+    assert z_cube_open == pytest.approx(CUBE_HALF, abs=0.003)
