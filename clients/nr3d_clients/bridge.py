@@ -611,6 +611,11 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--bitrate", type=int, help="bit/s (default 1000000)")
     p.add_argument("--control-hz", type=float, help="control rate (default 30)")
     p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
+    p.add_argument(
+        "--sim-motors",
+        action="store_true",
+        help="dry run: simulated Damiao motors on a trivial inertia plant, in this process (needs --interface virtual)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p.parse_args(argv)
 
@@ -630,18 +635,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     import zenoh
 
+    stop = threading.Event()
+    dry_run: list[Any] = []
     try:
         zconf = zenoh_config(args.zenoh_connect, args.zenoh_listen, args.zenoh_mode, args.zenoh_config)
+        if args.sim_motors:
+            dry_run = _start_sim_motors(cfg, stop)
         bridge = Bridge(cfg)
     except Nr3dError as e:
         print(f"nr3d-bridge: {e}", file=sys.stderr)
+        stop.set()
+        for item in dry_run:
+            item()
         return 2
     try:
         bridge.start()
         log.info(
             "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)
         )
-        stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
         try:
@@ -665,7 +676,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     finally:
         bridge.close()
+        stop.set()
+        for item in dry_run:
+            item()
     return 0
+
+
+def _start_sim_motors(cfg: BridgeConfig, stop: threading.Event) -> list[Callable[[], None]]:
+    """``--sim-motors``: SimMotorBank + InertiaPlant on the config's virtual channel; returns cleanup calls."""
+    from nr3d_clients.sim.can_motors import InertiaPlant, SimMotorBank, SimMotorConfig
+
+    if cfg.interface != "virtual":
+        raise ConfigError(
+            f"--sim-motors needs --interface virtual, not {cfg.interface!r} (it never drives real motors)"
+        )
+    if any(m.protocol != "damiao" for m in cfg.motors):
+        raise ConfigError(
+            "--sim-motors simulates Damiao motors only; set protocol = 'damiao' for every motor"
+        )
+    sims = [SimMotorConfig(m.name, m.can_id, m.master_id, m.p_max, m.v_max, m.t_max) for m in cfg.motors]
+    lo, hi = np.array(cfg.safety.joint_limits.lower), np.array(cfg.safety.joint_limits.upper)
+    plant = InertiaPlant(np.clip(0.0, lo, hi))
+    bus = can.Bus(interface="virtual", channel=cfg.channel, ignore_config=True)
+    bank = SimMotorBank(bus, sims, clock=plant.clock)
+    plant.attach(bank)
+    bank.start()
+    th = threading.Thread(target=plant.run_realtime, args=(stop,), daemon=True, name="sim-motors-plant")
+    th.start()
+    log.warning("--sim-motors: driving SIMULATED motors on virtual channel %r", cfg.channel)
+    return [lambda: th.join(2), bank.stop, bus.shutdown]
 
 
 __all__ = [

@@ -415,3 +415,45 @@ def test_cli_reports_the_silent_motor_and_prints_config(capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed["interface"] == "virtual" and printed["bitrate"] == 500000
     assert [m["name"] for m in printed["motors"]] == list(NAMES)
+
+
+def test_cli_dry_run_over_zenoh_tracks_targets_reports_state_and_estops():
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    states: list[protocol.JointsMessage] = []
+
+    def wait_for(pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if states and pred(states[-1]):
+                return True
+            time.sleep(0.03)
+        return False
+
+    with zenoh.open(zenoh_config(listen=[endpoint])) as executor:
+        executor.declare_subscriber(
+            "nr3d/dry/state", lambda s: states.append(protocol.decode_joints(s.payload.to_bytes()))
+        )
+        cmd = [sys.executable, "-m", "nr3d_clients.bridge", "--interface", "virtual", "--channel", "dry",
+               "--sim-motors", "--robot-id", "dry", "--zenoh-connect", endpoint]  # fmt: skip
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        try:
+            assert wait_for(lambda m: m.status == "holding", 30), f"no state from the bridge: {states[-1:]}"
+            np.testing.assert_allclose(states[-1].positions, 0.0, atol=1e-3)
+            goal = np.array([0.3, -0.3, 0.3, 0.2, 0.2, -0.3])
+            pub = executor.declare_publisher("nr3d/dry/target")
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline and not np.allclose(states[-1].positions, goal, atol=0.02):
+                pub.put(protocol.encode_joints(protocol.JointsMessage("x", protocol.now_ns(), NAMES, goal)))
+                time.sleep(1 / 30)
+            np.testing.assert_allclose(states[-1].positions, goal, atol=0.02)
+            assert states[-1].status == "tracking" and states[-1].names == NAMES
+            executor.put("nr3d/dry/estop", b"stop")
+            assert wait_for(lambda m: m.status == "estopped", 10)
+        finally:
+            proc.terminate()
+            _out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert "SIMULATED motors" in err and "e-stop" in err

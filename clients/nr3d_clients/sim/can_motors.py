@@ -250,3 +250,43 @@ class SimMotorBank:
             return self._by_name[name]
         except KeyError:
             raise KeyError(f"no simulated motor {name!r}; have {list(self._by_name)}") from None
+
+
+class InertiaPlant:
+    """The simplest physics behind a :class:`SimMotorBank`: per joint ``I qdd = tau - b qd``, no gravity.
+
+    For dry runs of the bridge without MuJoCo (``nr3d-bridge --sim-motors``); the MuJoCo arm is the real sim.
+    Its :meth:`clock` is the bank's clock. Semi-implicit Euler at ``dt``: stable for kp/I up to ~(1/dt)².
+    """
+
+    def __init__(self, q0: np.ndarray, inertia: float = 2e-3, damping: float = 0.01, dt: float = 0.002):
+        self.q = np.asarray(q0, dtype=np.float64).copy()  # (n_motors,)
+        self.qd = np.zeros_like(self.q)
+        self.inertia, self.damping, self.dt = inertia, damping, dt
+        self.t = 0.0
+        self.bank: SimMotorBank | None = None
+
+    def clock(self) -> float:
+        return self.t
+
+    def attach(self, bank: SimMotorBank) -> None:
+        self.bank = bank
+        bank.update_measurement(self.q, self.qd, np.zeros_like(self.q))
+
+    def step(self, duration: float) -> None:
+        assert self.bank is not None, "attach a SimMotorBank first"
+        for _ in range(max(1, round(duration / self.dt))):
+            tau = self.bank.torques(self.q, self.qd)
+            self.qd = self.qd + self.dt * (tau - self.damping * self.qd) / self.inertia
+            self.q = self.q + self.dt * self.qd
+            self.t += self.dt
+            self.bank.update_measurement(self.q, self.qd, tau)
+
+    def run_realtime(self, stop: threading.Event, period: float = 0.01) -> None:
+        """Step in real time (in ``period`` chunks) until ``stop`` is set."""
+        import time
+
+        t0 = time.monotonic() - self.t
+        while not stop.is_set():
+            self.step(max(time.monotonic() - t0 - self.t, self.dt))
+            stop.wait(period)
