@@ -59,6 +59,9 @@ class Arm:
         self.q = np.array(q0, dtype=float)
         self.qd = np.zeros(6)
         self.physics(0.002)
+        # Replies normally take well under 1 ms; the generous wait only matters on a loaded CI machine, where a
+        # late reply must not look like a silent motor (collect returns as soon as all six have answered).
+        overrides.setdefault("reply_timeout_s", 0.2)
         self.cfg = koch_bridge_config(interface="virtual", channel=ch, **overrides)
         self.bridge = Bridge(self.buses[1], self.cfg, clock=self.clock)
 
