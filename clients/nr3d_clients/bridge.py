@@ -40,6 +40,7 @@ from nr3d_clients.arm_config import (
 )
 from nr3d_clients.motors import mit
 from nr3d_clients.motors.base import MotorBus, MotorFeedback, get_protocol
+from nr3d_clients.safety import limit_command, watchdog_action
 from nr3d_serve import protocol
 from nr3d_serve.errors import ConfigError, MotorError, Nr3dError, ProtocolError, SafetyError, TransportError
 from nr3d_serve.zenoh_config import build_zenoh_config
@@ -407,37 +408,34 @@ class Bridge:
         self._mode = "holding"
 
     def _safe_command(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Watchdog, range clamp, step and velocity limits -> (p_des, v_des), both (n_joints,)."""
+        """Watchdog, range clamp, step and velocity limits (safety.py) -> (p_des, v_des), both (n_joints,)."""
         s = self.config.safety
         assert self._cmd is not None
-        age = now - self._fresh_s
-        if age > s.watchdog_disable_s:
+        stamp = self._target_stamp if self._target is not None else None
+        action = watchdog_action(now, self._fresh_s, stamp, s)
+        if action == "disable":
             self._release_all()
             self._mode = "disabled"
-            log.warning("watchdog: no target for %.2f s, motors disabled", age)
-            return self._cmd, np.zeros(self._n)  # unused: callers see mode 'disabled' on the next tick
-        target_fresh = self._target is not None and now - self._target_stamp <= s.watchdog_hold_s
-        if not target_fresh:
-            if self._mode != "holding":
-                log.warning("watchdog: no fresh target for %.2f s, holding the measured position", age)
+            log.warning("watchdog: no target for %.2f s, motors disabled", now - self._fresh_s)
+            return self._cmd, np.zeros(self._n)  # not sent: tick() returns on mode 'disabled'
+        if action == "hold":
+            if self._mode != "holding":  # the hold point is read once, so it cannot creep
+                log.warning(
+                    "watchdog: no fresh target for %.2f s, holding the measured position", now - self._fresh_s
+                )
                 self._enter_hold()
             assert self._hold is not None
             self._cmd = self._hold.copy()
             return self._cmd, np.zeros(self._n)
         self._mode = "tracking"
-        goal = np.clip(self._target, self._lo, self._hi)
-        if np.any(goal != self._target):
+        last = self._last_tick if self._last_tick is not None else now
+        lc = limit_command(self._target, self._cmd, self._lo, self._hi, now - last, s)
+        if lc.range_clamped:
             self.limit_events["range"] += 1
-        dt = max(now - (self._last_tick if self._last_tick is not None else now), 0.0)
-        v_lim = s.max_velocity * dt
-        lim = min(s.max_step, v_lim)
-        delta = goal - self._cmd
-        if np.any(np.abs(delta) > lim):
-            self.limit_events["step" if s.max_step <= v_lim else "velocity"] += 1
-        step = np.clip(delta, -lim, lim)
-        self._cmd = self._cmd + step
-        v_des = step / dt if dt > 0 else np.zeros(self._n)
-        return self._cmd, np.clip(v_des, -s.max_velocity, s.max_velocity)
+        if lc.rate_limit is not None:
+            self.limit_events[lc.rate_limit] += 1
+        self._cmd = lc.p_des
+        return lc.p_des, lc.v_des
 
     def _check(self, fb: dict[str, MotorFeedback]) -> None:
         """Faults, silence and runaway speed stop the arm (latched) and raise MotorError."""

@@ -248,6 +248,16 @@ def test_a_motor_that_stops_answering_mid_run_stops_the_arm(arm):
     assert [s for n, s in zip(NAMES, _statuses(arm), strict=True) if n != "wrist_roll"] == [0] * 5
 
 
+def test_a_runaway_joint_speed_trips_the_stop(arm):
+    arm.bridge.start()
+    arm.cycle(2)
+    arm.qd[3] = 15.0  # e.g. a gearbox slipping: the encoder reports 15 rad/s on wrist_flex
+    arm.bank.update_measurement(arm.q, arm.qd, np.zeros(6))
+    with pytest.raises(MotorError, match=r"'wrist_flex' moves at 15\.0\d rad/s > trip_velocity=10\.0"):
+        arm.bridge.tick()
+    assert arm.bridge.mode == "fault" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+
+
 def test_a_can_bus_error_stops_the_arm_and_reports(arm):
     arm.bridge.start()
     arm.cycle(2)

@@ -1,0 +1,69 @@
+"""The bridge's safety arithmetic as pure functions (numpy only): the watchdog and the command limiter.
+
+:class:`nr3d_clients.bridge.Bridge` owns the state (last command, hold point, target and its stamp) and calls
+these once per tick; keeping them pure makes the rules easy to read and to reason about:
+
+- watchdog: the newest accepted target older than ``watchdog_hold_s`` -> hold; nothing fed the watchdog
+  (target or start) for ``watchdog_disable_s`` -> disable;
+- limiter: clamp the target into the joint range, then move the command toward it by at most
+  ``min(max_step, max_velocity * dt)`` per joint, with the matching velocity feed-forward ``step / dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from nr3d_clients.arm_config import SafetyConfig
+
+WatchdogAction = Literal["track", "hold", "disable"]
+
+
+def watchdog_action(
+    now: float, fed_s: float, target_stamp_s: float | None, cfg: SafetyConfig
+) -> WatchdogAction:
+    """What the arm may do now. ``fed_s``: when the watchdog was last fed; ``target_stamp_s``: None if no target."""
+    if now - fed_s > cfg.watchdog_disable_s:
+        return "disable"
+    if target_stamp_s is None or now - target_stamp_s > cfg.watchdog_hold_s:
+        return "hold"
+    return "track"
+
+
+@dataclass(frozen=True)
+class LimitedCommand:
+    """One tick's command after the limits: positions and velocity feed-forward, both (n_joints,)."""
+
+    p_des: np.ndarray
+    v_des: np.ndarray
+    range_clamped: bool  # the target lay outside the joint range
+    rate_limit: Literal["step", "velocity"] | None  # which rate limit bound this tick, if any
+
+
+def limit_command(
+    target: np.ndarray,
+    last_cmd: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    dt: float,
+    cfg: SafetyConfig,
+) -> LimitedCommand:
+    """Clamp ``target`` into [lower, upper] and rate-limit the move from ``last_cmd`` (all (n_joints,), rad)."""
+    goal = np.clip(target, lower, upper)  # (n_joints,)
+    dt = max(float(dt), 0.0)  # a clock that went backwards moves nothing
+    v_lim = cfg.max_velocity * dt
+    lim = min(cfg.max_step, v_lim)
+    delta = goal - last_cmd
+    bound = None
+    if np.any(np.abs(delta) > lim):
+        bound = "step" if cfg.max_step <= v_lim else "velocity"
+    step = np.clip(delta, -lim, lim)
+    v_des = step / dt if dt > 0 else np.zeros_like(step)
+    return LimitedCommand(
+        p_des=last_cmd + step,
+        v_des=np.clip(v_des, -cfg.max_velocity, cfg.max_velocity),
+        range_clamped=bool(np.any(goal != target)),
+        rate_limit=bound,
+    )
