@@ -15,6 +15,7 @@ targets on ``nr3d/<robot>/target``, where the bridge picks them up.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -35,6 +36,8 @@ from nr3d_serve.spec import Observation, PolicySpec, intrinsics_from_fov, scale_
 
 log = logging.getLogger(__name__)
 
+# Bridge status words (nr3d-bridge's mode) in which a new target is acted on; "disabled" (watchdog) re-arms.
+BRIDGE_READY = ("ok", "holding", "tracking", "disabled")
 STREAM_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://", "udp://", "tcp://", "rtmp://")
 
 
@@ -341,8 +344,8 @@ class StateListener:
             raise TransportError(
                 f"arm state on nr3d/{self.robot_id}/state is {age:.2f} s old (max {self.max_age_s})"
             )
-        if msg.status not in ("ok", "hold"):
-            raise TransportError(f"the bridge reports status {msg.status!r}; not asking for actions")
+        if msg.status.split(":")[0] not in BRIDGE_READY:  # e-stopped, faulted, closed: no point asking
+            raise TransportError(f"the bridge reports {msg.status!r}; not asking for actions")
         return msg.positions
 
     def close(self) -> None:
@@ -355,7 +358,8 @@ class TargetPublisher:
     def __init__(self, session: Any, robot_id: str, names: Sequence[str]) -> None:
         import zenoh
 
-        self.robot_id, self.names = robot_id, tuple(names)
+        # the bridge names joints plainly; LeRobot-style policies name actions "<joint>.pos"
+        self.robot_id, self.names = robot_id, tuple(n.removesuffix(".pos") for n in names)
         self._seq = 0
         self._pub = session.declare_publisher(
             f"nr3d/{robot_id}/target",
@@ -491,7 +495,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--loop", action="store_true", help="loop video files")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument(
-        "--spec-timeout", type=float, default=10.0, help="wait this long for the service's policy spec"
+        "--spec-timeout", type=float, default=10.0, help="wait this long for the service's policy spec (s)"
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority 1-99 for the control ticker (Linux; needs CAP_SYS_NICE)",
     )
     return p.parse_args(argv)
 
@@ -504,6 +514,18 @@ def _load_intrinsics(path: str | None) -> dict[str, np.ndarray]:
         return {str(k): np.asarray(v, dtype=np.float32).reshape(3, 3) for k, v in d.items()}
     except (OSError, ValueError, TypeError, AttributeError) as e:
         raise ConfigError(f"--intrinsics {path!r}: expected a JSON object camera -> 3x3 numbers ({e})") from e
+
+
+def _wait_for_spec(remote: Any, timeout_s: float) -> PolicySpec:
+    """The service's policy spec; the robot may come up before the service, so ask until ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return remote.spec
+        except TransportError:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.2)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -520,23 +542,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         conf = robot_zenoh_config(args.zenoh_connect or None, args.zenoh_mode, args.zenoh_config)
         session = open_session(conf)
         remote = ZenohPolicy(session, args.robot_id, timeout=args.timeout)
-        spec = remote.spec
-        given = _load_intrinsics(args.intrinsics)
-        for cam, src in zip(spec.cameras, args.source, strict=False):
-            sources.append(
-                open_source(
-                    src,
-                    cam.name,
-                    intrinsics=given.get(cam.name),
-                    fov_deg=args.fov,
-                    timeout_s=args.timeout,
-                    loop=args.loop,
-                )
-            )
-        if len(sources) != len(spec.cameras):
+        spec = _wait_for_spec(remote, args.spec_timeout)
+        if len(args.source) != len(spec.cameras):
             raise ConfigError(
-                f"the policy reads cameras {list(spec.camera_names)}; give one --source for each"
+                f"the policy reads cameras {list(spec.camera_names)}: give one --source for each, in that"
+                f" order (got {len(args.source)})"
             )
+        given = _load_intrinsics(args.intrinsics)
+        for cam, src in zip(spec.cameras, args.source, strict=True):
+            kw = dict(
+                intrinsics=given.get(cam.name), fov_deg=args.fov, timeout_s=args.timeout, loop=args.loop
+            )
+            sources.append(open_source(src, cam.name, **kw))
         policy = remote if args.mode == "query" else StreamPolicy(session, args.robot_id, spec, args.timeout)
         state = StateListener(session, args.robot_id)
         observe = ObservationBuilder(spec, sources, state.positions)
@@ -550,6 +567,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 merge=args.merge,
                 request_threshold=args.threshold,
                 max_frame_age_s=args.max_age,
+                rt_priority=args.rt_priority,
             ),
         )
         log.info(
@@ -559,10 +577,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             spec.model_id,
             args.mode,
         )
-        try:
-            stats = ex.run(duration_s=args.duration)
-        except KeyboardInterrupt:
-            stats = ex.stop()
+        with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C ends the run; the summary is still printed
+            ex.run(duration_s=args.duration)
+        stats = ex.stop()
+        for closeable in (targets, state, policy):
+            if hasattr(closeable, "close") and closeable is not remote:
+                closeable.close()
         print(json.dumps(stats.summary()))
         return 0
     except Nr3dError as e:

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +53,12 @@ class ExecutorConfig:
     max_frame_age_s: float = 1.0  # never execute a prediction computed from an older frame
     request_retry_s: float = 0.1  # after a failed request (camera, link, service), wait before asking again
     spin_s: float = 0.0005  # sleep to deadline - spin_s, then poll: sub-millisecond wake-up on a loaded host
+    # While the ticker runs, Python's GIL switch interval (default 5 ms) bounds how late the ticker thread
+    # gets the GIL back from the physics/encoding threads; 1 ms keeps tick jitter well under 5 ms. None: leave it.
+    gil_switch_interval_s: float | None = 0.001
+    # SCHED_FIFO priority (1-99) for the ticker thread while it runs, as real-time control loops use on Linux;
+    # None: normal scheduling. Needs CAP_SYS_NICE (root, or a container allowed to); refused -> a warning.
+    rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -70,6 +78,12 @@ class ExecutorConfig:
             raise ConfigError(f"executor: blend_old must be in [0, 1), got {self.blend_old!r}")
         if not (math.isfinite(self.ensemble_m) and self.ensemble_m >= 0.0):
             raise ConfigError(f"executor: ensemble_m must be finite and >= 0, got {self.ensemble_m!r}")
+        r = self.rt_priority
+        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 99):
+            raise ConfigError(f"executor: rt_priority must be an integer in 1..99 or None, got {r!r}")
+        g = self.gil_switch_interval_s
+        if g is not None and not (math.isfinite(g) and 0 < g <= 0.1):
+            raise ConfigError(f"executor: gil_switch_interval_s must be in (0, 0.1] or None, got {g!r}")
         if not (math.isfinite(self.spin_s) and 0.0 <= self.spin_s < 1.0 / self.control_hz):
             raise ConfigError(f"executor: spin_s must be in [0, 1/control_hz), got {self.spin_s!r}")
 
@@ -233,8 +247,9 @@ class ChunkExecutor:
                 self.stats.latency_ms.append((now - frame_stamp_ns) / 1e6)
         return added
 
-    def _fresh(self, k: int) -> list[_Prediction]:
-        t = self._tick_time(k)
+    def _fresh(self, k: int, at_ns: int | None = None) -> list[_Prediction]:
+        """Predictions for tick ``k`` whose frame is at most max age old at ``at_ns`` (default: k's time)."""
+        t = self._tick_time(k) if at_ns is None else max(at_ns, self._tick_time(k))
         max_age_ns = self.config.max_frame_age_s * 1e9
         return [p for p in self._plan.get(k, ()) if t - p.frame_stamp_ns <= max_age_ns]
 
@@ -321,7 +336,7 @@ class ChunkExecutor:
             if self._t0_ns is None:
                 self._t0_ns = now
             k = self._tick
-            preds = self._fresh(k)
+            preds = self._fresh(k, now)  # aged at the real execution time: a late tick must not run stale
             for old in [j for j in self._plan if j <= k]:
                 del self._plan[old]
         rec = TickRecord(tick=k, stamp_ns=now, action=None, late_ms=late_ms)
@@ -375,7 +390,42 @@ class ChunkExecutor:
             wall_base = self._tick_time(base_tick)
         deadline = start
         end = None if duration_s is None else start + round(duration_s * 1e9)
-        n = 0
+        old_switch = sys.getswitchinterval()
+        if self.config.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.config.gil_switch_interval_s)
+        old_sched = self._set_realtime()
+        try:
+            self._tick_loop(deadline, end, period, base_tick, wall_base, until)
+        finally:
+            sys.setswitchinterval(old_switch)
+            if old_sched is not None:
+                os.sched_setscheduler(0, *old_sched)
+        return self.stats
+
+    def _set_realtime(self) -> tuple[int, os.sched_param] | None:
+        """SCHED_FIFO for the calling thread (Linux: pid 0 is this thread); returns what to restore."""
+        prio = self.config.rt_priority
+        if prio is None or not hasattr(os, "sched_setscheduler"):
+            return None
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            return old
+        except OSError as e:
+            log.warning(
+                "executor: SCHED_FIFO priority %d refused (%s); ticking with normal scheduling", prio, e
+            )
+            return None
+
+    def _tick_loop(
+        self,
+        deadline: int,
+        end: int | None,
+        period: int,
+        base_tick: int,
+        wall_base: int,
+        until: Callable[[], bool] | None,
+    ) -> None:
         while not self._stop.is_set():
             if end is not None and deadline >= end:
                 break
@@ -385,18 +435,15 @@ class ChunkExecutor:
             if late >= period:  # skip whole periods we slept through
                 skipped = late // period
                 self.stats.missed_ticks += int(skipped)
-                n += int(skipped)
                 with self._lock:
                     self._tick += int(skipped)
                 deadline += skipped * period
                 late -= skipped * period
             # the plan's tick times are wall-clock: keep tick k at wall_base + (k - base) * period
             self.step(now_ns=wall_base + (self._tick - base_tick) * period + late, late_ms=late / 1e6)
-            n += 1
             deadline += period
             if until is not None and until():
                 break
-        return self.stats
 
     def _sleep_until(self, deadline_ns: int) -> None:
         spin = round(self.config.spin_s * 1e9)

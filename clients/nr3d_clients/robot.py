@@ -18,6 +18,7 @@ import itertools
 import logging
 import os
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -127,13 +128,18 @@ class SimRobot(_BridgeRobot):
         self.bridge_config = koch_bridge_config(
             interface="virtual", channel=channel, **dict(cfg.bridge_overrides)
         )
-        if self.bridge_config.names != tuple(spec.action_names[: len(self.bridge_config.names)]):
-            log.warning("policy actions %s vs arm joints %s", spec.action_names, self.bridge_config.names)
+        joints = tuple(n.removesuffix(".pos") for n in spec.action_names)  # LeRobot names: "<joint>.pos"
+        if joints != self.bridge_config.names:
+            raise ConfigError(
+                f"the policy's actions {list(spec.action_names)} are not the arm's joints"
+                f" {list(self.bridge_config.names)} (in order)"
+            )
         self.bridge = Bridge(self._bridge_bus, self.bridge_config)
         self.runner = RealtimeRunner(self.sim)
         # An EGL context is current in one thread at a time: every GL call (renderer creation, renders, close)
         # runs on this one thread, whichever thread asks for a frame.
         self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nr3d-sim-gl")
+        self.render_ms: list[float] = []  # per camera render, for benchmarks
         self.sources = [
             RenderSource(
                 cam.name,
@@ -146,7 +152,11 @@ class SimRobot(_BridgeRobot):
         self._started = False
 
     def _render(self, cam: str, height: int, width: int) -> np.ndarray:
-        return self._gl.submit(self.sim.render, cam, height, width).result()
+        t0 = time.perf_counter()
+        rgb = self._gl.submit(self.sim.render, cam, height, width).result()
+        if len(self.render_ms) < 100_000:
+            self.render_ms.append((time.perf_counter() - t0) * 1e3)
+        return rgb
 
     @staticmethod
     def _camera_map(

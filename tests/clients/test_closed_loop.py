@@ -14,10 +14,12 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -204,6 +206,65 @@ def test_service_killed_and_restarted_mid_episode_holds_then_resumes(service, se
     after = [rec for t, rec, _, _ in log if t > t_ready and rec.action is not None]
     assert len(after) >= 20, f"{len(after)} ticks executed after the restart"
     assert ex.stats.request_errors >= 1
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory) -> Path:
+    """A 1 s looping camera stand-in at the policy's size: a moving bright square on a dark table."""
+    path = tmp_path_factory.mktemp("video") / "cam.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (128, 96))
+    for i in range(30):
+        bgr = np.full((96, 128, 3), 40, np.uint8)
+        bgr[30:50, 2 * i : 2 * i + 20] = (0, 0, 230)
+        out.write(bgr)
+    out.release()
+    return path
+
+
+@pytest.mark.parametrize("mode", ["query", "stream"])
+def test_nr3d_camera_drives_the_bridge_node_over_zenoh(mode, service, session, robot, video, capsys):
+    """The deployed topology: nr3d-camera (video sources) and the bridge node talk only through Zenoh."""
+    from nr3d_clients.bridge import BridgeNode
+    from nr3d_clients.camera import main
+
+    robot.reset(seed=episode_seed("eval", 2))
+    node = BridgeNode(robot.bridge, session, f"cam-{mode}")
+    stop = threading.Event()
+    t = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    t.start()
+    q0 = robot.commanded()
+    try:
+        rc = main(["--source", str(video), "--source", str(video), "--robot-id", f"cam-{mode}", "--mode", mode,
+                   "--zenoh-connect", service.endpoint, "--fov", "60", "--loop", "--duration", "2.0"])  # fmt: skip
+    finally:
+        stop.set()
+        t.join(5)
+        node.close()
+        robot.stop()
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0
+    assert summary["chunks"] >= 3 and summary["executed_ticks"] >= 30, summary
+    assert node.rejected == 0, node.last_error  # every target the camera client sent was a valid one
+    assert np.max(np.abs(robot.commanded() - q0)) > 1e-3  # the bridge followed the targets
+
+
+def test_nr3d_camera_without_a_bridge_sends_nothing(service, video, capsys):
+    from nr3d_clients.camera import main
+
+    received: list[bytes] = []
+    s = open_session(robot_zenoh_config(service.endpoint))
+    sub = s.declare_subscriber(
+        "nr3d/nobridge/target", lambda sample: received.append(sample.payload.to_bytes())
+    )
+    try:
+        rc = main(["--source", str(video), "--source", str(video), "--robot-id", "nobridge",
+                   "--zenoh-connect", service.endpoint, "--fov", "60", "--loop", "--duration", "1.0"])  # fmt: skip
+    finally:
+        sub.undeclare()
+        s.close()
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and summary["executed_ticks"] == 0 and summary["request_errors"] >= 1
+    assert received == []  # no state from a bridge -> no frame sent, no target published
 
 
 def test_sim_eval_cli_over_http_prints_episodes_and_summary(service, capsys):

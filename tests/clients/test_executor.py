@@ -274,3 +274,15 @@ def test_failing_policy_is_reported_and_the_arm_holds():
     t.join(5)
     assert sent == [] and ex.stats.executed_ticks == 0
     assert ex.stats.request_errors >= 2 and "wrong state length" in ex.stats.last_error
+
+
+def test_a_late_tick_does_not_run_a_prediction_that_went_stale_meanwhile():
+    clock, sent = Clock(), []
+    spec = make_spec(chunk=30)
+    ex = make_executor(TaggedPolicy(spec), clock, sent, merge="latest", max_frame_age_s=0.1)
+    chunk = TaggedPolicy(spec).infer(Observation(images={}, state=np.zeros(2), stamp_ns=T0))
+    ex.add_chunk(chunk, T0, now_ns=T0)
+    assert all(ex.step(now_ns=T0 + k * PERIOD).action is not None for k in range(3))
+    # tick 3 is scheduled 99.99 ms after the frame (fresh) but the ticker wakes 5 ms late: now it is stale
+    late = ex.step(now_ns=T0 + 3 * PERIOD + 5_000_000)
+    assert late.action is None and len(sent) == 3
