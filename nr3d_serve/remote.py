@@ -40,7 +40,9 @@ def observation_to_frame(
     from nr3d_serve.runtime import encode_image  # cv2, only when encoding
 
     images = [encode_image(im, cam, image_encoding, jpeg_quality) for cam, im in obs.images.items()]
-    intr = None if obs.intrinsics is None else {k: np.asarray(v, np.float32) for k, v in obs.intrinsics.items()}
+    intr = (
+        None if obs.intrinsics is None else {k: np.asarray(v, np.float32) for k, v in obs.intrinsics.items()}
+    )
     stamp = obs.stamp_ns if obs.stamp_ns else now_ns()
     return FrameMessage(robot_id, int(obs.seq), int(stamp), images, np.asarray(obs.state, np.float32), intr)
 
@@ -86,7 +88,9 @@ class ZenohPolicy:
         elif isinstance(session_or_config, zenoh.Session):
             self.session, self._owned = session_or_config, False
         else:
-            raise TypeError(f"expected a zenoh.Session or zenoh.Config, got {type(session_or_config).__name__}")
+            raise TypeError(
+                f"expected a zenoh.Session or zenoh.Config, got {type(session_or_config).__name__}"
+            )
         if not robot_id or "/" in robot_id or "*" in robot_id:
             raise InputError(f"robot_id {robot_id!r} must be one non-empty key segment (no '/' or '*')")
         self.robot_id, self.timeout = robot_id, float(timeout)
@@ -122,7 +126,9 @@ class ZenohPolicy:
             )
             reply = replies.recv()  # the first answer; raises once the query ends without any
         except z.ZError as e:
-            raise TransportError(f"no answer on {key} within {self.timeout:.2f} s (is the service up?): {e}") from e
+            raise TransportError(
+                f"no answer on {key} within {self.timeout:.2f} s (is the service up?): {e}"
+            ) from e
         if reply.err is not None:
             raise TransportError(f"{key} answered an error: {reply.err.payload.to_bytes()[:200]!r}")
         return reply.ok.payload.to_bytes()
@@ -198,7 +204,9 @@ class HttpPolicy:
             self._local.conn = c
         return c
 
-    def _request(self, method: str, path: str, body: bytes | None, headers: dict[str, str]) -> tuple[int, bytes]:
+    def _request(
+        self, method: str, path: str, body: bytes | None, headers: dict[str, str]
+    ) -> tuple[int, bytes]:
         if self.token:
             headers = dict(headers, Authorization=f"Bearer {self.token}")
         for attempt in (0, 1):  # a kept-alive connection the server closed: retry once on a fresh one

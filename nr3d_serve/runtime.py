@@ -322,9 +322,18 @@ class OnnxPolicy:
             raise CheckpointError(f"{p}: head {spec.head!r} but the graph's 'noise' input presence disagrees")
 
     def _default_intrinsics(self) -> dict[str, np.ndarray] | None:
-        """Per-camera K at the model input size from ``spec.extra['default_intrinsics']`` (camera -> 3x3)."""
+        """Per-camera K at the model input size, when the metadata says what the policy was trained with.
+
+        ``spec.extra['default_intrinsics']`` (camera -> 3x3 at the input size) wins; else the training config's
+        field-of-view prior ``extra['config']['policy']['fov_deg']`` (the pinhole nr3d-train built when the
+        dataset had no intrinsics: f = H / (2 tan(fov/2)), centred principal point).
+        """
         raw = self.spec.extra.get("default_intrinsics")
         if raw is None:
+            cfg = self.spec.extra.get("config")
+            fov = cfg.get("policy", {}).get("fov_deg") if isinstance(cfg, dict) else None
+            if isinstance(fov, (int, float)) and not isinstance(fov, bool):
+                return {c.name: intrinsics_from_fov(c.height, c.width, float(fov)) for c in self.spec.cameras}
             return None
         try:
             out = {c.name: np.asarray(raw[c.name], dtype=np.float32).reshape(3, 3) for c in self.spec.cameras}

@@ -167,6 +167,14 @@ def test_default_intrinsics_from_metadata_and_implicit_models(
             np.stack(list(obs.images.values())), np.stack([k, k]), np.zeros(6, np.float32), path
         )
         np.testing.assert_allclose(pol.infer(obs).actions, want, rtol=1e-5, atol=1e-5)
+    # a policy trained on pinholes built from a field of view (nr3d-train --fov): that prior is the default
+    fov = build_contract_model(tmp_path / "fov.onnx", config={"policy": {"fov_deg": 50.0}})
+    with OnnxPolicyCtx(fov) as pol:
+        k50 = intrinsics_from_fov(32, 32, 50.0)
+        want = reference_actions(
+            np.stack(list(obs.images.values())), np.stack([k50, k50]), np.zeros(6, np.float32), fov
+        )
+        np.testing.assert_allclose(pol.infer(obs).actions, want, rtol=1e-5, atol=1e-5)
     with OnnxPolicyCtx(models["implicit"]) as pol:
         assert pol.infer(obs).actions.shape == (4, 6)  # no intrinsics needed
 

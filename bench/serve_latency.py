@@ -1,0 +1,278 @@
+"""Serving latency and throughput of the real service (uvicorn subprocess, Zenoh on loopback). Prints ONE JSON object.
+
+    python bench/serve_latency.py --config tiny            # or resnet18_224, or --model PATH.onnx
+
+What it measures (frames are two JPEG images at the model's input size, encoded once like a camera would):
+- model_ms_p50: the server's own onnxruntime time per request (timing_ms.inference), single robot;
+- zenoh_e2e_ms_*: ZenohPolicy round trip (encode frame -> query -> reply decoded), one robot, sequential;
+- http_e2e_ms_*: HttpPolicy round trip (protocol frame POSTed on a kept-alive connection), sequential;
+- *_overhead_ms_p50: p50 of (e2e - that request's server inference time);
+- robots concurrent robots (own zenoh session each, closed loop): batched_fps vs sequential_fps (one robot), p99,
+  and that every request got exactly its own answer (lost, duplicated);
+- rss_mb_1k / rss_mb_10k: the server's resident memory after 1k and 10k requests.
+
+--config builds the model with the exporter (nr3d_export) when it is available, else a contract-conforming
+stand-in of similar compute (tests/serve/contract_model.py); ``model_source`` says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "serve"))
+
+from serve_helpers import Server, metric_value  # noqa: E402
+
+from nr3d_serve.errors import TransportError  # noqa: E402
+from nr3d_serve.protocol import FrameMessage, now_ns  # noqa: E402
+from nr3d_serve.remote import HttpPolicy, ZenohPolicy  # noqa: E402
+from nr3d_serve.runtime import OnnxPolicy, encode_image  # noqa: E402
+from nr3d_serve.spec import PolicySpec, intrinsics_from_fov  # noqa: E402
+from nr3d_serve.zenoh_config import build_zenoh_config, open_session  # noqa: E402
+
+STANDINS = {
+    "tiny": {"height": 96, "width": 96, "trunk": True},
+    "resnet18_224": {"height": 224, "width": 224, "trunk": True},
+}
+
+
+def make_model(config: str, out: Path) -> tuple[Path, str]:
+    """(path, source): the real exported policy if the exporter is importable, else the contract stand-in."""
+    try:
+        import torch
+        from nr3d_export.checkpoint import save_checkpoint
+        from nr3d_export.config import get_config
+        from nr3d_export.model.policy import build_policy
+        from nr3d_export.onnx_export import export_checkpoint
+
+        torch.manual_seed(0)
+        torch.set_num_threads(2)
+        cfg = get_config(config)
+        policy = build_policy(cfg.policy)
+        ckpt = out / f"{config}.pt"
+        save_checkpoint(ckpt, policy, cfg)
+        onnx_path = out / f"{config}.onnx"
+        export_checkpoint(ckpt, onnx_path)
+        return onnx_path, "exporter"
+    except Exception as e:  # exporter not landed or its API differs: fall back, and say so
+        from contract_model import build_contract_model
+
+        path = build_contract_model(
+            out / f"{config}_standin.onnx", model_id=f"{config}-standin", **STANDINS[config]
+        )
+        return path, f"contract-standin ({type(e).__name__}: {str(e)[:120]})"
+
+
+def frame_for(spec: PolicySpec, quality: int = 90):
+    rng = np.random.default_rng(0)
+    ims, k = [], {}
+    for c in spec.cameras:
+        img = rng.integers(0, 256, (c.height, c.width, 3), dtype=np.uint8)
+        img = (img // 32 * 32).astype(np.uint8)  # blocky like a scene, not white noise: realistic JPEG sizes
+        ims.append(encode_image(img, c.name, "jpeg", quality))
+        k[c.name] = intrinsics_from_fov(c.height, c.width, 60.0)
+    state = np.zeros(spec.state_dim, np.float32)
+
+    def make(robot: str, seq: int) -> FrameMessage:
+        return FrameMessage(robot, seq, now_ns(), ims, state, k)
+
+    return make, sum(len(i.data) for i in ims)
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+
+
+def timed(pol, make, robot: str, n: int, seq0: int = 0) -> tuple[list[float], list[float], list[int]]:
+    e2e, inf, seqs = [], [], []
+    for i in range(n):
+        t = time.perf_counter()
+        ch = pol.infer_frame(make(robot, seq0 + i))
+        e2e.append((time.perf_counter() - t) * 1e3)
+        inf.append(ch.timing_ms.get("inference", float("nan")))
+        seqs.append(ch.seq)
+    return e2e, inf, seqs
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--model", type=Path, help="an exported .onnx policy")
+    g.add_argument("--config", choices=sorted(STANDINS), default="tiny")
+    ap.add_argument("--threads", type=int, default=2, help="server intra-op threads")
+    ap.add_argument("--n", type=int, default=200, help="sequential requests per transport")
+    ap.add_argument("--robots", type=int, default=8)
+    ap.add_argument("--seconds", type=float, default=10.0, help="duration of the concurrent-robots run")
+    ap.add_argument("--rss-requests", type=int, default=10_000)
+    ap.add_argument("--max-batch", type=int, default=8)
+    ap.add_argument("--window-ms", type=float, default=1.0)
+    args = ap.parse_args(argv)
+
+    tmp = Path(tempfile.mkdtemp(prefix="nr3d-bench-"))
+    if args.model is not None:
+        model, source = args.model, "file"
+    else:
+        model, source = make_model(args.config, tmp)
+    local = OnnxPolicy(model, threads=args.threads)
+    spec = local.spec
+    make, jpeg_bytes = frame_for(spec)
+    # the model alone, in this process, B=1, on the same prepared inputs the server would build
+    f0 = make("bench", 0)
+    from nr3d_serve.runtime import frame_to_observation
+
+    prep = local.prepare(frame_to_observation(f0, 1 << 30))
+    for _ in range(5):
+        local.infer_prepared(*prep)
+    direct = [local.infer_prepared(*prep).timing_ms["inference"] for _ in range(min(args.n, 100))]
+    local.close()
+
+    env = {
+        "NR3D_MODEL": str(model),
+        "NR3D_THREADS": str(args.threads),
+        "OMP_NUM_THREADS": str(args.threads),
+        "NR3D_MAX_BATCH": str(args.max_batch),
+        "NR3D_BATCH_WINDOW_MS": str(args.window_ms),
+        "NR3D_MAX_FRAME_AGE_MS": "0",
+    }
+    srv = Server(env, tmp / "server.log")
+    out: dict[str, object] = {"config": args.config if args.model is None else None, "model": str(model)}
+    out["model_source"] = source
+    try:
+        srv.wait_ready()
+        zconf = build_zenoh_config("peer", connect=srv.zenoh)
+        session = open_session(zconf)
+        time.sleep(0.5)
+        zp = ZenohPolicy(session, "r0", timeout=10.0)
+        hp = HttpPolicy(srv.url, timeout=30.0)
+        timed(zp, make, "r0", 20)  # warm-up
+        timed(hp, make, "r0", 20)
+        z_e2e, z_inf, _ = timed(zp, make, "r0", args.n)
+        h_e2e, h_inf, _ = timed(hp, make, "r0", args.n)
+        single_p50 = pct(z_e2e, 50)
+        seq_fps = 1e3 / float(np.mean(z_e2e))
+
+        # concurrent robots, closed loop, own session each
+        sessions = [open_session(build_zenoh_config("peer", connect=srv.zenoh)) for _ in range(args.robots)]
+        time.sleep(0.5)
+        pols = [ZenohPolicy(s, f"r{i}", timeout=30.0) for i, s in enumerate(sessions)]
+        for p in pols:
+            timed(p, make, p.robot_id, 3)
+        before = srv.metrics()
+        stop = threading.Event()
+        lat: list[list[float]] = [[] for _ in pols]
+        sent = [0] * len(pols)
+        wrong = [0] * len(pols)
+
+        def robot(i: int) -> None:
+            seq = 0
+            while not stop.is_set():
+                sent[i] += 1
+                t = time.perf_counter()
+                try:
+                    ch = pols[i].infer_frame(make(pols[i].robot_id, seq))
+                except TransportError:
+                    continue  # counted as lost (sent, never answered)
+                lat[i].append((time.perf_counter() - t) * 1e3)
+                wrong[i] += ch.seq != seq
+                seq += 1
+
+        threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(pols))]
+        t0 = time.perf_counter()
+        for t in threads:
+            t.start()
+        time.sleep(args.seconds)
+        stop.set()
+        for t in threads:
+            t.join()
+        wall = time.perf_counter() - t0
+        after = srv.metrics()
+        answered = sum(len(x) for x in lat)
+        all_lat = [v for x in lat for v in x]
+        runs = metric_value(after, "nr3d_batch_size_count") - metric_value(before, "nr3d_batch_size_count")
+        reqs = metric_value(after, "nr3d_batch_size_sum") - metric_value(before, "nr3d_batch_size_sum")
+
+        # memory: continue with all robots until 1k, then 10k requests in total since start
+        def burst(total: int) -> None:
+            per = [total // len(pols) + (1 if i < total % len(pols) else 0) for i in range(len(pols))]
+            ts = [
+                threading.Thread(target=timed, args=(p, make, p.robot_id, k))
+                for p, k in zip(pols, per, strict=True)
+            ]
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join()
+
+        done = int(metric_value(srv.metrics(), "nr3d_batch_size_sum"))
+        burst(max(0, 1000 - done))
+        rss_1k = rss_mb(srv.proc.pid)
+        burst(max(0, args.rss_requests - 1000))
+        rss_10k = rss_mb(srv.proc.pid)
+        for s in sessions:
+            s.close()
+        session.close()
+        hp.close()
+
+        model_p50 = pct(z_inf, 50)
+        batched_fps = answered / wall
+        out.update(
+            {
+                "threads": args.threads,
+                "cameras": len(spec.cameras),
+                "image": [spec.cameras[0].height, spec.cameras[0].width],
+                "jpeg_bytes_per_frame": jpeg_bytes,
+                "n": args.n,
+                "model_ms_p50": round(model_p50, 3),
+                "model_direct_ms_p50": round(pct(direct, 50), 3),
+                "zenoh_e2e_ms_p50": round(single_p50, 3),
+                "zenoh_e2e_ms_p99": round(pct(z_e2e, 99), 3),
+                "zenoh_overhead_ms_p50": round(
+                    pct([e - i for e, i in zip(z_e2e, z_inf, strict=True)], 50), 3
+                ),
+                "http_e2e_ms_p50": round(pct(h_e2e, 50), 3),
+                "http_e2e_ms_p99": round(pct(h_e2e, 99), 3),
+                "http_overhead_ms_p50": round(pct([e - i for e, i in zip(h_e2e, h_inf, strict=True)], 50), 3),
+                "robots": len(pols),
+                "sequential_fps": round(seq_fps, 2),
+                "batched_fps": round(batched_fps, 2),
+                "batched_over_sequential": round(batched_fps / seq_fps, 3),
+                "robots_ms_p50": round(pct(all_lat, 50), 3),
+                "robots_ms_p99": round(pct(all_lat, 99), 3),
+                "robots_p99_over_single_p50": round(pct(all_lat, 99) / single_p50, 3),
+                "mean_batch_size": round(reqs / runs, 3) if runs else None,
+                "sent": sum(sent),
+                "answered": answered,
+                "lost": sum(sent) - answered,
+                "wrong_or_duplicated": sum(wrong),
+                "rss_requests": int(metric_value(srv.metrics(), "nr3d_batch_size_sum")),
+                "rss_mb_1k": round(rss_1k, 1),
+                "rss_mb_10k": round(rss_10k, 1),
+                "rss_growth_pct": round(100 * (rss_10k - rss_1k) / rss_1k, 2),
+                "cpu_count": os.cpu_count(),
+            }
+        )
+    finally:
+        srv.stop()
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
