@@ -268,9 +268,9 @@ def test_nr3d_camera_without_a_bridge_sends_nothing(service, video, capsys):
 
 
 def test_sim_eval_cli_over_http_prints_episodes_and_summary(service, capsys):
-    from nr3d_clients.sim.evaluate import main
+    from nr3d_clients.sim.cli import main
 
-    rc = main(["--task", "touch_cube", "--episodes", "1", "--seed", "3", "--http", service.url,
+    rc = main(["eval", "--task", "touch_cube", "--episodes", "1", "--seed", "3", "--http", service.url,
                "--time-limit", "1.5", "--robot-id", "sim1"])  # fmt: skip
     out = capsys.readouterr().out.strip().splitlines()
     assert rc == 0, out
@@ -283,8 +283,10 @@ def test_sim_eval_cli_over_http_prints_episodes_and_summary(service, capsys):
 
 
 def test_sim_eval_cli_reports_an_unreachable_service(capsys):
-    from nr3d_clients.sim.evaluate import main
+    from nr3d_clients.sim.cli import main
 
-    rc = main(["--task", "touch_cube", "--episodes", "1", "--http", f"http://127.0.0.1:{free_port()}"])
+    rc = main(
+        ["eval", "--task", "touch_cube", "--episodes", "1", "--http", f"http://127.0.0.1:{free_port()}"]
+    )
     assert rc == 2
     assert "nr3d-sim eval:" in capsys.readouterr().err

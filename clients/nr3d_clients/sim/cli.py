@@ -67,6 +67,18 @@ def _record_run(args: argparse.Namespace) -> int:
     return 0 if result.saved == cfg.episodes else 1
 
 
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    from nr3d_clients.sim.evaluate import add_arguments
+
+    add_arguments(p)
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    from nr3d_clients.sim.evaluate import run_cli
+
+    return run_cli(args)
+
+
 # Subcommand registry: name -> (help, add_arguments(parser), run(args) -> exit code).
 COMMANDS: dict[
     str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -75,6 +87,11 @@ COMMANDS: dict[
         "record scripted-expert demonstrations as a LeRobot v3 dataset",
         _record_arguments,
         _record_run,
+    ),
+    "eval": (
+        "closed-loop episodes of a served policy (Zenoh or HTTP) at unseen positions, in real time",
+        _eval_arguments,
+        _eval_run,
     ),
 }
 

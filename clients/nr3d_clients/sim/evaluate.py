@@ -42,6 +42,7 @@ class EvalConfig:
     max_frame_age_s: float = 1.0
     time_limit_s: float | None = None
     fov_deg: float | None = None
+    rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 1:
@@ -57,6 +58,7 @@ class EvalConfig:
             merge=self.merge,
             request_threshold=self.request_threshold,
             max_frame_age_s=self.max_frame_age_s,
+            rt_priority=self.rt_priority,
         )
 
 
@@ -147,7 +149,7 @@ def evaluate(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``eval`` subcommand's options (shared with ``nr3d-sim``)."""
     p.add_argument("--task", default="touch_cube", help="task name (see nr3d_clients.sim.tasks.TASKS)")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes to run")
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed (eval split)")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument(
@@ -157,11 +159,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-id", default="sim", help="robot name in the zenoh keys nr3d/<robot>/...")
     p.add_argument("--token", default=None, help="API token for --http (Authorization: Bearer)")
     p.add_argument("--timeout", type=float, default=2.0, help="per-request timeout (s)")
-    p.add_argument("--merge", choices=MERGE_MODES, default="weighted")
-    p.add_argument("--threshold", type=float, default=0.5)
-    p.add_argument("--max-age", type=float, default=1.0)
+    p.add_argument("--merge", choices=MERGE_MODES, default="weighted", help="how overlapping chunks merge")
+    p.add_argument("--threshold", type=float, default=0.5, help="ask when remaining <= this x chunk")
+    p.add_argument("--max-age", type=float, default=1.0, help="never execute actions from older frames (s)")
     p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default: the task's)")
-    p.add_argument("--fov", type=float, default=None)
+    p.add_argument("--fov", type=float, default=None, help="vertical field of view (deg) of the sim cameras")
+    p.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1-99 of the ticker")
 
 
 def remote_policy(args: argparse.Namespace) -> tuple[Policy, Callable[[], None]]:
@@ -192,6 +195,7 @@ def run_cli(args: argparse.Namespace) -> int:
             max_frame_age_s=args.max_age,
             time_limit_s=args.time_limit,
             fov_deg=args.fov,
+            rt_priority=args.rt_priority,
         )
         _task(config.task)  # unknown task -> a clear error before connecting
         policy, close = remote_policy(args)
