@@ -302,25 +302,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 # --- the library entry points ---------------------------------------------------------------------------------------
 
 
-def _check_input_file(path: Path) -> None:
-    """Clear messages for the usual wrong files before torch.load's own error."""
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.is_dir():
-        raise CheckpointError(
-            f"{path}: is a directory, expected a checkpoint file (.pt written by nr3d-train)"
-        )
-    if zipfile.is_zipfile(path):
-        return  # torch's own format; load_checkpoint judges the contents
+def _check_not_onnx(path: Path) -> None:
+    """A common mistake gets its own message: an ONNX file given where the checkpoint belongs."""
+    if not path.is_file() or zipfile.is_zipfile(path):
+        return  # missing files and torch zips: load_checkpoint reports those
     try:
         m = onnx.load(str(path), load_external_data=False)
-    except Exception:  # not protobuf: fall through to the generic message
-        m = None
-    if m is not None and len(m.graph.node) > 0:
+    except Exception:  # not protobuf at all: load_checkpoint says "not a readable torch checkpoint"
+        return
+    if len(m.graph.node) > 0:
         raise CheckpointError(
-            f"{path}: is an ONNX model, not a checkpoint; nr3d-export takes the .pt from nr3d-train"
+            f"checkpoint {str(path)!r} is an ONNX model, not a checkpoint; nr3d-export takes the .pt from nr3d-train"
         )
-    raise CheckpointError(f"{path}: not a torch checkpoint (not a zip archive written by torch.save)")
 
 
 def export_policy(
@@ -444,7 +437,7 @@ def export_checkpoint(
         raise ConfigError(f"output path must end in .onnx, got {str(out)!r}")
     if out.resolve() == ckpt_path.resolve():
         raise ConfigError(f"output path {str(out)!r} is the checkpoint itself")
-    _check_input_file(ckpt_path)
+    _check_not_onnx(ckpt_path)
     loaded = load_checkpoint(ckpt_path)
     extra = {"checkpoint": ckpt_path.name, "checkpoint_step": int(loaded.step)}
     return export_policy(

@@ -1,0 +1,333 @@
+"""nr3d-export: the exported graph reproduces the torch policy, carries its spec, and bad input never leaves files."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from nr3d_export.checkpoint import CHECKPOINT_FORMAT_VERSION, save_checkpoint
+from nr3d_export.config import config_from_dict, get_config
+from nr3d_export.data.synthetic import write_synthetic_dataset
+from nr3d_export.model.policy import build_policy
+from nr3d_export.onnx_export import (
+    ExportOptions,
+    dataset_feeds,
+    export_checkpoint,
+    export_policy,
+    main,
+    weights_sha256,
+)
+
+from nr3d_serve.spec import PolicySpec, intrinsics_from_fov
+
+torch.set_num_threads(1)
+
+KINDS = ("continuous",) * 5 + ("binary",)  # a Koch arm: five joints and a thresholded gripper
+FUSIONS = ("add", "concat", "cross_attn", "self_attn", "none")
+SIZE = (32, 48)
+
+
+def small_config(head: str = "act", fusion: str = "add", intrinsics: str = "explicit", **over):
+    """The tiny presets shrunk further so that an export takes about a second."""
+    cfg = get_config("tiny_diffusion" if head == "diffusion" else "tiny")
+    pol = dataclasses.replace(
+        cfg.policy,
+        fusion=fusion,
+        intrinsics=intrinsics,
+        fov_deg=60.0,
+        image_size=SIZE,
+        action_kinds=KINDS,
+        chunk_size=8,
+        ddim_steps=4,
+        cnn_channels=(8, 16, 32, 32),
+        depth_channels=(8, 16, 16),
+        hidden_dim=32,
+        n_heads=2,
+        ff_dim=64,
+        down_dims=(16, 32, 64),
+        step_embed_dim=16,
+        keypoints=8,
+        **over,
+    )
+    return dataclasses.replace(cfg, policy=pol)
+
+
+def stats(dim: int) -> dict[str, dict[str, torch.Tensor]]:
+    """Non-trivial normalisation (robot units far from the normalised ones) so the graph must apply it."""
+    g = torch.Generator().manual_seed(1)
+    mean, std = torch.randn(dim, generator=g) * 20, torch.rand(dim, generator=g) * 10 + 1
+    return {
+        k: {"mean": mean, "std": std, "min": mean - 3 * std, "max": mean + 3 * std}
+        for k in ("state", "action")
+    }
+
+
+def make_policy(cfg, seed: int = 0):
+    torch.manual_seed(seed)
+    st = stats(6) if cfg.policy.state_names else {"action": stats(6)["action"]}
+    return build_policy(cfg.policy, st).eval()
+
+
+def observation(
+    batch: int, seed: int, head: str, chunk: int = 8, state: bool = True
+) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    feeds = {
+        "images": rng.integers(0, 256, (batch, 2, *SIZE, 3), dtype=np.uint8),
+        "intrinsics": np.broadcast_to(intrinsics_from_fov(*SIZE, 55.0), (batch, 2, 3, 3)).copy(),
+    }
+    if state:
+        feeds["state"] = (rng.normal(0, 20, (batch, 6))).astype(np.float32)
+    if head == "diffusion":
+        feeds["noise"] = rng.standard_normal((batch, chunk, 6)).astype(np.float32)
+    return feeds
+
+
+def torch_actions(policy, feeds) -> np.ndarray:
+    t = {k: torch.from_numpy(v) for k, v in feeds.items()}
+    with torch.no_grad():
+        return policy(t["images"], t["intrinsics"], t.get("state"), t.get("noise")).numpy()
+
+
+def quiet(*_a) -> None:
+    pass
+
+
+@pytest.mark.parametrize("intrinsics", ["explicit", "implicit"])
+@pytest.mark.parametrize("fusion", FUSIONS)
+@pytest.mark.parametrize("head", ["act", "diffusion"])
+def test_exported_graph_matches_torch(tmp_path: Path, head: str, fusion: str, intrinsics: str) -> None:
+    cfg = small_config(head, fusion, intrinsics)
+    policy = make_policy(cfg)
+    out = tmp_path / "p.onnx"
+    # the exporter's own parity harness runs in the other tests; here the test measures parity itself
+    export_policy(policy, out, options=ExportOptions(verify=False), log=quiet)
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    want = ["images", "intrinsics", "state"] + (["noise"] if head == "diffusion" else [])
+    assert [i.name for i in sess.get_inputs()] == want
+    assert [o.name for o in sess.get_outputs()] == ["actions"]
+    for batch in (1, 3):  # dynamic batch axis
+        feeds = observation(batch, seed=batch, head=head)
+        got, ref = sess.run(None, feeds)[0], torch_actions(policy, feeds)
+        assert got.shape == (batch, 8, 6)
+        np.testing.assert_allclose(got[..., :5], ref[..., :5], atol=1e-4, rtol=0)
+        assert set(np.unique(got[..., 5])) <= {0.0, 1.0}
+        np.testing.assert_array_equal(got[..., 5], ref[..., 5])
+    if intrinsics == "implicit" or fusion == "none":  # the input exists and is ignored
+        feeds = observation(1, seed=7, head=head)
+        other = {**feeds, "intrinsics": feeds["intrinsics"] * 1.5}
+        np.testing.assert_array_equal(sess.run(None, feeds)[0], sess.run(None, other)[0])
+
+
+def test_metadata_round_trip(tmp_path: Path) -> None:
+    cfg = small_config("act")
+    policy = make_policy(cfg)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, policy, cfg, step=123)
+    res = export_checkpoint(ckpt, options=ExportOptions(random_samples=2), log=quiet)
+    assert res.onnx_path == tmp_path / "m.onnx"
+    meta = ort.InferenceSession(str(res.onnx_path)).get_modelmeta().custom_metadata_map
+    assert meta["nr3d.format_version"] == "1"
+    spec = PolicySpec.from_json(meta["nr3d.spec"])
+    assert (
+        spec == policy.spec()
+    )  # cameras + size, intrinsics_required, names, kinds, chunk, fps, head, model_id
+    assert spec.cameras[0].height == SIZE[0] and spec.intrinsics_required and spec.action_kinds == KINDS
+    assert config_from_dict(spec.extra["config"]) == cfg
+    assert spec.extra["weights_sha256"] == weights_sha256(policy)
+    assert spec.extra["checkpoint_step"] == 123
+    (p,) = spec.extra["parity"]
+    assert p["ok"] and p["source"] == "random" and p["max_abs_error"] <= 1e-4
+
+
+def test_policy_without_state_has_no_state_input(tmp_path: Path) -> None:
+    policy = make_policy(small_config("act", state_names=()))
+    export_policy(policy, tmp_path / "n.onnx", options=ExportOptions(random_samples=2), log=quiet)
+    sess = ort.InferenceSession(str(tmp_path / "n.onnx"))
+    assert [i.name for i in sess.get_inputs()] == ["images", "intrinsics"]
+    feeds = observation(2, seed=5, head="act", state=False)
+    np.testing.assert_allclose(
+        sess.run(None, feeds)[0][..., :5], torch_actions(policy, feeds)[..., :5], atol=1e-4
+    )
+
+
+def test_diffusion_is_one_loop_over_ddim_steps(tmp_path: Path) -> None:
+    """The sampler is an ONNX Loop around one denoising step (not unrolled) and reproduces torch's sampler."""
+    sizes = {}
+    for steps in (4, 8):
+        cfg = small_config("diffusion")
+        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, ddim_steps=steps))
+        policy = make_policy(cfg)
+        out = tmp_path / f"d{steps}.onnx"
+        res = export_policy(policy, out, options=ExportOptions(verify=False), log=quiet)
+        model = onnx.load(str(out))
+        loops = [n for n in model.graph.node if n.op_type == "Loop"]
+        assert len(loops) == 1
+        sizes[steps] = len(model.graph.node) + len(loops[0].attribute[0].g.node)
+        assert res.spec.extra["ddim_steps"] == steps
+    assert sizes[4] == sizes[8]  # graph size does not grow with the number of steps
+    sess = ort.InferenceSession(str(out))
+    feeds = observation(2, seed=3, head="diffusion")
+    np.testing.assert_allclose(
+        sess.run(None, feeds)[0][..., :5], torch_actions(policy, feeds)[..., :5], atol=1e-4
+    )
+    other = {**feeds, "noise": feeds["noise"][::-1].copy() * 0.5}
+    assert np.abs(sess.run(None, other)[0] - sess.run(None, feeds)[0]).max() > 1e-3  # the noise matters
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("ds") / "ds", episodes=2, frames=10, image_size=(48, 64)
+    )
+
+
+@pytest.fixture()
+def checkpoint(tmp_path: Path) -> Path:
+    cfg = small_config("act")
+    ckpt = tmp_path / "c.pt"
+    save_checkpoint(ckpt, make_policy(cfg), cfg)
+    return ckpt
+
+
+def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path, capsys) -> None:
+    rc = main(
+        [str(checkpoint), "--data", str(dataset), "--int8", "--calib", str(dataset), "--calib-samples", "8"]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "parity (dataset:" in out and "int8 (" in out
+    fp32, int8 = tmp_path / "c.onnx", tmp_path / "c.int8.onnx"
+    meta = ort.InferenceSession(str(fp32)).get_modelmeta().custom_metadata_map
+    extra = PolicySpec.from_json(meta["nr3d.spec"]).extra
+    assert [p["source"].split(":")[0] for p in extra["parity"]] == ["random", "dataset"]
+    assert all(p["ok"] for p in extra["parity"])
+    s8 = ort.InferenceSession(str(int8))
+    spec8 = PolicySpec.from_json(s8.get_modelmeta().custom_metadata_map["nr3d.spec"])
+    fig = spec8.extra["int8"]
+    assert fig["speedup_vs_fp32"] > 0 and fig["action_error_max"] == extra["int8"]["action_error_max"]
+    assert any(n.op_type == "QuantizeLinear" for n in onnx.load(str(int8)).graph.node)
+    # stated bound for the tiny model on real (in-distribution) frames: int8 actions stay within 10% of the
+    # smallest action std (robot units) of fp32's (measured: about 4%)
+    action_std = stats(6)["action"]["std"][:5].min().item()
+    s32 = ort.InferenceSession(str(fp32))
+    for feeds in dataset_feeds(dataset, spec8, 12):
+        err = np.abs(s8.run(None, feeds)[0] - s32.run(None, feeds)[0])[..., :5]
+        assert err.max() <= 0.10 * action_std, err.max()
+
+
+def test_triton_repository(checkpoint: Path, tmp_path: Path) -> None:
+    rc = main([str(checkpoint), "--no-verify", "--triton", str(tmp_path / "repo"), "--triton-name", "arm"])
+    assert rc == 0
+    cfg = (tmp_path / "repo" / "arm" / "config.pbtxt").read_text()
+    for name in ("images", "intrinsics", "state", "actions"):
+        assert f'name: "{name}"' in cfg
+    assert "dims: [ 2, 32, 48, 3 ]" in cfg and "TYPE_UINT8" in cfg and "dynamic_batching" in cfg
+    assert (tmp_path / "repo/arm/1/model.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()
+
+
+def _bad_files(tmp_path: Path, checkpoint: Path) -> dict[str, Path]:
+    rnd = tmp_path / "random.pt"
+    rnd.write_bytes(np.random.default_rng(0).bytes(4096))
+    zf = tmp_path / "other.pt"
+    with zipfile.ZipFile(zf, "w") as z:
+        z.writestr("hello.txt", "not a checkpoint")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"model": torch.zeros(3)}, foreign)
+    newer = tmp_path / "newer.pt"
+    payload = torch.load(checkpoint, weights_only=True)
+    payload["format_version"] = CHECKPOINT_FORMAT_VERSION + 1
+    torch.save(payload, newer)
+    m = onnx.helper.make_model(
+        onnx.helper.make_graph(
+            [onnx.helper.make_node("Identity", ["x"], ["y"])],
+            "g",
+            [onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+            [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])],
+        )
+    )
+    onnx_file = tmp_path / "model.pt"
+    onnx.save(m, str(onnx_file))
+    trunc = tmp_path / "truncated.pt"
+    trunc.write_bytes(checkpoint.read_bytes()[:2000])
+    return {
+        "random": rnd,
+        "zip": zf,
+        "foreign": foreign,
+        "newer": newer,
+        "onnx": onnx_file,
+        "truncated": trunc,
+        "missing": tmp_path / "nope.pt",
+    }
+
+
+EXPECTED = {
+    "random": "not a readable torch checkpoint",
+    "zip": "not a readable torch checkpoint",
+    "foreign": "not an nr3d checkpoint",
+    "newer": "newer",
+    "onnx": "is an ONNX model",
+    "truncated": "not a readable torch checkpoint",
+    "missing": "does not exist",
+}
+
+
+def test_bad_inputs_exit_2_and_write_nothing(checkpoint: Path, tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for kind, path in _bad_files(bad, checkpoint).items():
+        before = set(bad.iterdir())
+        out = bad / f"{kind}.out.onnx"
+        rc = main([str(path), "-o", str(out)])
+        err = capsys.readouterr().err
+        assert rc == 2, (kind, err)
+        assert str(path) in err and EXPECTED[kind] in err, (kind, err)
+        assert set(bad.iterdir()) == before  # no output, no temp files
+    # a failed parity check exits non-zero and writes nothing either
+    cfg = small_config("diffusion")
+    ckpt = tmp_path / "d.pt"
+    save_checkpoint(ckpt, make_policy(cfg), cfg)
+    rc = main([str(ckpt), "--tol", "1e-12"])
+    assert rc == 1 and "parity check failed" in capsys.readouterr().err
+    assert not (tmp_path / "d.onnx").exists() and not list(tmp_path.glob(".d.onnx*"))
+
+
+def test_cli_help_and_unknown_option(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    help_text = capsys.readouterr().out
+    for flag in (
+        "--output",
+        "--no-verify",
+        "--data",
+        "--int8",
+        "--calib",
+        "--triton",
+        "--opset",
+        "--tol",
+        "Exit codes",
+    ):
+        assert flag in help_text
+    with pytest.raises(SystemExit) as e:
+        main(["x.pt", "--frobnicate"])
+    assert e.value.code == 2 and "--frobnicate" in capsys.readouterr().err
+
+
+def test_console_script(checkpoint: Path, tmp_path: Path) -> None:
+    exe = Path(sys.executable).with_name("nr3d-export")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "nr3d_export.onnx_export"]
+    out = tmp_path / "x" / "policy.onnx"
+    done = subprocess.run([*cmd, str(checkpoint), "-o", str(out)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "max abs action error" in done.stdout and f"wrote {out}" in done.stdout
+    sess = ort.InferenceSession(str(out))
+    assert sess.run(None, observation(1, 0, "act"))[0].shape == (1, 8, 6)
