@@ -135,6 +135,8 @@ class ArmSceneConfig:
     cameras: tuple[CameraConfig, ...] = DEFAULT_CAMERAS
     torque_limits: dict[str, float] = field(default_factory=lambda: dict(TORQUE_LIMITS))
     timestep: float = 0.002
+    # Shadow maps triple the CPU (llvmpipe) render time at small sizes (~8 -> ~25 ms per frame): off by default.
+    shadows: bool = False
 
     def __post_init__(self) -> None:
         bad = [o for o in self.objects if o not in OBJECT_NAMES]
@@ -281,7 +283,7 @@ def build_mjcf(config: ArmSceneConfig | None = None) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual><global offwidth="1280" offheight="960"/><map znear="0.01" zfar="50"/>
-    <quality shadowsize="1024"/></visual>
+    <quality shadowsize="{1024 if cfg.shadows else 0}"/></visual>
   <default><geom solref="0.005 1" solimp="0.95 0.99 0.001"/></default>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" width="256"
@@ -291,7 +293,7 @@ def build_mjcf(config: ArmSceneConfig | None = None) -> str:
              height="64"/>
   </asset>
   <worldbody>
-    <light pos="0.3 0.5 1.2" dir="-0.25 -0.4 -1" diffuse="0.7 0.7 0.7"/>
+    <light pos="0.3 0.5 1.2" dir="-0.25 -0.4 -1" diffuse="0.7 0.7 0.7" castshadow="{str(cfg.shadows).lower()}"/>
     <light pos="-0.4 -0.2 1.0" dir="0.3 0.2 -1" diffuse="0.35 0.35 0.35" castshadow="false"/>
     <geom name="table" type="box" size="0.5 0.5 0.02" pos="0 0.15 -0.02" material="table" friction="0.6 0.01 0.001"/>
     {cams}

@@ -9,6 +9,7 @@ torques (``torques(q, qd)``) and reports the result back (``update_measurement(q
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections.abc import Sequence
@@ -104,6 +105,7 @@ class KochSim:
         fovy_deg: float | None = None,
         torque_source: TorqueSource | None = None,
         seed: int = 0,
+        shadows: bool = False,
     ) -> None:
         h, w = image_size
         if not (isinstance(h, int) and isinstance(w, int) and 8 <= h <= 960 and 8 <= w <= 1280):
@@ -114,6 +116,7 @@ class KochSim:
             cameras = [CameraConfig(c.name, c.pos, c.target, float(fovy_deg), c.up) for c in cameras]
         self.cameras: tuple[CameraConfig, ...] = tuple(cameras)
         self.image_size = (h, w)
+        self.shadows = bool(shadows)
         self.torque_source: TorqueSource = torque_source if torque_source is not None else PDTorqueSource()
         self.lock = threading.RLock()
         self._models: dict[tuple[str, ...], mujoco.MjModel] = {}
@@ -132,7 +135,9 @@ class KochSim:
         t = get_task(task or self.task_name)
         with self.lock:
             if t.objects not in self._models:
-                self._models[t.objects] = load_model(ArmSceneConfig(objects=t.objects, cameras=self.cameras))
+                self._models[t.objects] = load_model(
+                    ArmSceneConfig(objects=t.objects, cameras=self.cameras, shadows=self.shadows)
+                )
             model = self._models[t.objects]
             if model is not self.model:
                 self._close_renderers()
@@ -262,7 +267,13 @@ class KochSim:
     def _renderer(self, height: int, width: int) -> mujoco.Renderer:
         key = (height, width)
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            except mujoco.FatalError as e:
+                raise ConfigError(
+                    f"MuJoCo cannot create an OpenGL context ({e}); MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}."
+                    " Headless: set MUJOCO_GL=egl (or osmesa) before mujoco is first imported"
+                ) from e
         return self._renderers[key]
 
     def render(self, cam: str, height: int | None = None, width: int | None = None) -> np.ndarray:
