@@ -181,15 +181,23 @@ class SimRobot(_BridgeRobot):
 
     def reset(self, seed: int = 0, task: str | None = None) -> dict:
         """A new episode: stop the clock, place the objects (seeded), restart physics, start the bridge."""
+        from nr3d_clients.bridge import LATCHED
+
         self.stop()
         info = self.sim.reset(task or self.config.task, seed)
+        # One substep so the motor firmware measures the new pose (the previous episode's command acts for
+        # 2 ms only); then the bridge starts with the clock stopped and holds exactly where the arm is.
+        self.sim.step(self.sim.model.opt.timestep)
         # the first render of a size creates its GL context (~100 ms under the sim lock); do it before the
         # clock runs, or physics would catch up in a burst and the motors' CAN timeout would trip
         for src in self.sources:
             src.read()
-        self.runner.start()
         with self._bridge_lock:
-            self.bridge.start()  # checks every motor answers, holds the measured position, enables
+            if self.bridge.mode in LATCHED:  # a fault or e-stop in the previous episode
+                self.bridge.reset()
+            else:
+                self.bridge.start()  # every motor answers, hold the measured position, enable
+        self.runner.start()
         self._started = True
         self.targets_sent = 0
         self.last_target = None

@@ -23,7 +23,7 @@ import numpy as np
 
 from nr3d_clients.executor import MERGE_MODES, ChunkExecutor, ExecutorConfig
 from nr3d_clients.robot import SimRobot, SimRobotConfig
-from nr3d_serve.errors import ConfigError, Nr3dError
+from nr3d_serve.errors import ConfigError, MotorError, Nr3dError
 from nr3d_serve.spec import Policy
 
 log = logging.getLogger(__name__)
@@ -98,10 +98,14 @@ def run_episode(
         return success["v"]
 
     t0 = time.monotonic()
+    fault = ""
     try:
-        stats = ex.run(duration_s=limit, until=done)
+        ex.run(duration_s=limit, until=done)
+    except MotorError as e:  # the bridge stopped the arm: the episode fails, the next one resets the bridge
+        fault = str(e)
+        log.error("episode stopped by a bridge fault: %s", e)
     finally:
-        ex.stop()
+        stats = ex.stop()
         robot.stop()
     s = stats.summary()
     figures = {
@@ -113,7 +117,9 @@ def run_episode(
         "request_errors": s["request_errors"],
         "chunk_latency_ms_p50": round(float(s["chunk_latency_ms_p50"]), 2),
     }
-    return success["v"], figures
+    if fault:
+        figures["fault"] = json.dumps(fault)
+    return success["v"] and not fault, figures
 
 
 def evaluate(
