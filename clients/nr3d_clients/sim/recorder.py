@@ -29,7 +29,7 @@ from nr3d_clients.sim.arm_model import JOINT_NAMES
 from nr3d_clients.sim.env import KochSim, PDTorqueSource
 from nr3d_clients.sim.expert import CONTROL_HZ, make_expert
 from nr3d_clients.sim.tasks import episode_seed, get_task
-from nr3d_serve.errors import ConfigError
+from nr3d_serve.errors import ConfigError, MotorError
 
 DRIVES = ("can", "pd")
 SETTLE_S = 0.4  # after the script ends, let objects come to rest before judging success
@@ -73,6 +73,7 @@ class RecordResult:
     saved: int
     attempts: int
     failed_seeds: list[int] = field(default_factory=list)
+    errors: dict[int, str] = field(default_factory=dict)  # seed -> why the bridge stopped the arm
     frames: int = 0
     wall_s: float = 0.0
 
@@ -83,6 +84,7 @@ class RecordResult:
             "attempts": self.attempts,
             "failed": len(self.failed_seeds),
             "failed_seeds": self.failed_seeds,
+            "motor_errors": {str(k): v for k, v in self.errors.items()},
             "frames": self.frames,
             "wall_s": round(self.wall_s, 2),
         }
@@ -103,9 +105,12 @@ class CanDrive:
         self.bank = SimMotorBank(self._buses[0], koch_sim_motor_configs(), clock=sim.clock)
         sim.torque_source = self.bank
         self.bank.start()
-        self.bridge = Bridge(
-            self._buses[1], koch_bridge_config(interface="virtual", channel=channel), clock=sim.clock
+        # Lockstep: physics waits for the bridge, so waiting longer for replies costs nothing when they come
+        # at once and keeps a busy machine's scheduling delays from counting as silent motors.
+        cfg = koch_bridge_config(
+            interface="virtual", channel=channel, reply_timeout_s=0.25, start_timeout_s=1.0
         )
+        self.bridge = Bridge(self._buses[1], cfg, clock=sim.clock)
         self.sim = sim
 
     def begin(self) -> None:
@@ -219,7 +224,12 @@ def record(cfg: RecordConfig, progress: bool = True) -> RecordResult:
                 sim.reset(cfg.task, seed)
                 result.attempts += 1
                 ep_frames[0] = 0
-                if run_expert_episode(sim, drive, on_frame):
+                try:
+                    ok = run_expert_episode(sim, drive, on_frame)
+                except MotorError as e:  # the bridge stopped the arm: a failed demonstration, reported
+                    ok = False
+                    result.errors[seed] = str(e)
+                if ok:
                     writer.save_episode()
                     result.saved += 1
                     result.frames += ep_frames[0]
