@@ -25,6 +25,9 @@ _LAZY: dict[str, str] = {
     "pseudo_point_map": "nr3d_export.model.pseudo_points",
     "Nr3dPolicy": "nr3d_export.model.policy",
     "build_policy": "nr3d_export.model.policy",
+    "TorchPolicy": "nr3d_export.model.torch_policy",
+    "ssi_loss": "nr3d_export.depth_pretrain",
+    "pretrain_depth": "nr3d_export.depth_pretrain",
     # checkpoints (torch)
     "CHECKPOINT_FORMAT_VERSION": "nr3d_export.checkpoint",
     "save_checkpoint": "nr3d_export.checkpoint",
