@@ -15,10 +15,10 @@ diffusion heads (x_T of the DDIM sampler, drawn here from a seeded generator); o
 from __future__ import annotations
 
 import math
-import queue
 import struct
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,66 +160,78 @@ class _Request:
 
 
 class Batcher:
-    """Fuses requests that are already waiting into one run, on a dedicated thread.
+    """Fuses requests that are already waiting into one run.
 
-    A request that finds the queue empty runs at once (no window for a lone robot). Only while the runner is
-    busy do requests pile up; the next turn takes all of them (up to ``max_batch``) and, since others are
-    evidently arriving, waits up to ``window_s`` for more before running.
+    A request that finds the runtime idle runs at once on the caller's thread: no window, and no hand-off to
+    another thread (each costs about a millisecond on a loaded 2-core machine). Requests that arrive while a
+    run is in progress queue up; the dedicated batching thread then takes all of them (up to ``max_batch``)
+    and, since others are evidently arriving, waits up to ``window_s`` for more before running them together.
+    At most one run is in progress at a time (onnxruntime already uses every intra-op thread for it).
     """
 
     def __init__(self, run_batch: Any, max_batch: int, window_s: float, on_batch: Any = None) -> None:
         self._run_batch = run_batch  # (list[_Request]) -> (B, T, A)
         self._max_batch, self._window_s, self._on_batch = max_batch, window_s, on_batch
-        self._q: queue.SimpleQueue[_Request | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._loop, name="nr3d-batcher", daemon=True)
+        self._cv = threading.Condition()
+        self._queue: deque[_Request] = deque()
+        self._running = False  # a run (inline or on the thread) is in progress
         self._closed = False
+        self._thread = threading.Thread(target=self._loop, name="nr3d-batcher", daemon=True)
         self._thread.start()
 
     def submit(self, req: _Request) -> Future:
-        if self._closed:
-            raise Nr3dError("the policy runtime is closed")
-        self._q.put(req)
+        with self._cv:
+            if self._closed:
+                raise Nr3dError("the policy runtime is closed")
+            inline = not self._running and not self._queue
+            if inline:
+                self._running = True
+            else:
+                self._queue.append(req)
+                self._cv.notify_all()
+        if inline:
+            try:
+                self._run([req])
+            finally:
+                with self._cv:
+                    self._running = False
+                    if self._queue:  # requests that queued meanwhile go to the batching thread
+                        self._cv.notify_all()  # (only then: waking it for nothing costs a GIL hand-off)
         return req.future
 
     def close(self) -> None:
-        if not self._closed:
+        with self._cv:
             self._closed = True
-            self._q.put(None)
-            self._thread.join(timeout=5.0)
+            self._cv.notify_all()
+        self._thread.join(timeout=5.0)
+        with self._cv:  # nothing may wait forever on a closed runtime
+            while self._queue:
+                self._queue.popleft().future.set_exception(Nr3dError("the policy runtime is closed"))
 
     def _loop(self) -> None:
         while True:
-            first = self._q.get()
-            if first is None:
-                return
-            batch = [first]
-            stop = False
-            while len(batch) < self._max_batch:  # take what is already waiting
-                try:
-                    r = self._q.get_nowait()
-                except queue.Empty:
-                    break
-                if r is None:
-                    stop = True
-                    break
-                batch.append(r)
-            if len(batch) > 1 and self._window_s > 0 and not stop:
-                deadline = time.perf_counter() + self._window_s
-                while len(batch) < self._max_batch:
-                    left = deadline - time.perf_counter()
-                    if left <= 0:
-                        break
-                    try:
-                        r = self._q.get(timeout=left)
-                    except queue.Empty:
-                        break
-                    if r is None:
-                        stop = True
-                        break
-                    batch.append(r)
-            self._run(batch)
-            if stop:
-                return
+            with self._cv:
+                while not self._closed and (self._running or not self._queue):
+                    self._cv.wait()
+                if self._closed:
+                    return
+                self._running = True
+                batch = [self._queue.popleft() for _ in range(min(self._max_batch, len(self._queue)))]
+                if len(batch) > 1 and self._window_s > 0:
+                    deadline = time.perf_counter() + self._window_s
+                    while len(batch) < self._max_batch and not self._closed:
+                        if self._queue:
+                            batch.append(self._queue.popleft())
+                            continue
+                        left = deadline - time.perf_counter()
+                        if left <= 0:
+                            break
+                        self._cv.wait(left)
+            try:
+                self._run(batch)
+            finally:
+                with self._cv:
+                    self._running = False
 
     def _run(self, batch: list[_Request]) -> None:
         t0 = time.perf_counter()
@@ -279,6 +291,9 @@ class OnnxPolicy:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
+        # idle intra-op threads would spin after each run, stealing the cores the next request's JPEG decode
+        # needs (measured on 2 cores: 9.6 ms instead of 2 ms per 224x224 two-camera request)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self._sess = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
         except Exception as e:
