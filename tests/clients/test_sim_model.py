@@ -79,6 +79,16 @@ def test_step_asks_the_torque_source_every_substep_and_clamps_to_the_motor_limit
     np.testing.assert_allclose(applied, [TORQUE_LIMITS[n] for n in JOINT_NAMES])
 
 
+def test_control_ticks_stay_on_the_30hz_grid():
+    sim = KochSim("touch_cube", image_size=(32, 40))
+    t0 = sim.clock()
+    for _ in range(90):
+        sim.step(1 / 30)
+    assert sim.clock() - t0 == pytest.approx(3.0, abs=1e-9)  # not 90 x 17 substeps = 3.06 s
+    with pytest.raises(InputError, match="dt"):
+        sim.step(float("nan"))
+
+
 def test_garbage_torque_never_reaches_the_joints():
     sim = KochSim(
         "touch_cube", image_size=(32, 40), torque_source=_Counting(np.array([0, 0, np.nan, 0, 0, 0.0]))

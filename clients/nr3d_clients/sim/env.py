@@ -154,6 +154,7 @@ class KochSim:
             mujoco.mj_resetData(self.model, self.data)
             self.data.time = t_prev
             self.episode_start_s = t_prev
+            self._goal_time = t_prev
             self.data.qpos[self._qadr] = HOME_Q
             self.task_name = t.name
             self.task_info = t.place_objects(self, np.random.default_rng(seed))
@@ -170,10 +171,17 @@ class KochSim:
         self.torque_source.update_measurement(q, qd, np.zeros_like(q))
 
     def step(self, dt: float) -> None:
-        """Advance physics by ``dt`` seconds in substeps of the model timestep, asking the torque source each one."""
-        n = max(1, round(dt / self.model.opt.timestep))
+        """Advance physics by ``dt`` seconds in substeps of the model timestep, asking the torque source each one.
+
+        Substeps are counted against an accumulated goal time, so 1/30 s ticks take 17, 17, 16, ... substeps of
+        2 ms and sim time stays exactly on the 30 Hz grid instead of drifting 2 % ahead.
+        """
+        if not (math.isfinite(dt) and dt >= 0):
+            raise InputError(f"step: dt must be a finite number of seconds >= 0, got {dt!r}")
         with self.lock:
             m, d = self.model, self.data
+            self._goal_time = max(self._goal_time, float(d.time) - m.opt.timestep / 2) + dt
+            n = max(0, round((self._goal_time - float(d.time)) / m.opt.timestep))
             for _ in range(n):
                 q, qd = d.qpos[self._qadr].copy(), d.qvel[self._vadr].copy()
                 tau = np.asarray(self.torque_source.torques(q, qd), dtype=float)
