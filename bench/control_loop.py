@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold", type=float, default=0.5)
     p.add_argument("--task", default="touch_cube")
     p.add_argument("--threads", type=int, default=1, help="service onnxruntime threads")
-    p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the ticker; 0: normal")
+    p.add_argument("--rt-priority", type=int, default=20, help="SCHED_FIFO priority of the ticker; 0: normal")
     p.add_argument(
         "--gil-switch-ms", type=float, default=1.0, help="GIL switch interval while ticking; 0: leave"
     )
@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     from nr3d_clients.robot import SimRobot, SimRobotConfig
     from nr3d_clients.sim.tasks import episode_seed
 
+    from nr3d_serve.errors import MotorError
     from nr3d_serve.remote import HttpPolicy, ZenohPolicy
     from nr3d_serve.zenoh_config import open_session
 
@@ -117,9 +118,13 @@ def main(argv: list[str] | None = None) -> int:
         )
         ex = ChunkExecutor(policy, robot.observe, robot.send_target, cfg, hold=robot.hold, on_tick=robot.tick)
         t0 = time.monotonic()
-        stats = ex.run(duration_s=args.seconds)
+        fault = ""
+        try:
+            ex.run(duration_s=args.seconds)
+        except MotorError as e:  # reported in the JSON, not a traceback
+            fault = str(e)
         wall = time.monotonic() - t0
-        ex.stop()
+        stats = ex.stop()
         s = stats.summary()
         lag = robot.runner.max_lag_s
         robot.stop()
@@ -137,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             "jitter_ms_p50": round(s["jitter_ms_p50"], 3),
             "jitter_ms_p99": round(s["jitter_ms_p99"], 3),
             "jitter_ms_max": round(s["jitter_ms_max"], 3),
+            "tick_work_ms_p50": round(s["tick_work_ms_p50"], 3),
+            "tick_work_ms_p99": round(s["tick_work_ms_p99"], 3),
             "idle_ticks": s["idle_ticks"],
             "hold_ticks_before_first_chunk": s["hold_ticks"] - s["idle_ticks"],
             "executed_ticks": s["executed_ticks"],
@@ -151,8 +158,10 @@ def main(argv: list[str] | None = None) -> int:
             "sim_max_lag_ms": round(lag * 1e3, 2),
             "bridge_mode": robot.bridge.mode,
         }
+        if fault:
+            out["fault"] = fault
         print(json.dumps(out))
-        return 0
+        return 1 if fault else 0
     finally:
         if robot is not None:
             robot.close()

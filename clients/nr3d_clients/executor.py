@@ -119,10 +119,12 @@ class ExecutorStats:
     request_errors: int = 0
     last_error: str = ""
     late_ms: list[float] = field(default_factory=list)
+    work_ms: list[float] = field(default_factory=list)  # how long each tick's work took (on_tick included)
     latency_ms: list[float] = field(default_factory=list)  # frame capture -> chunk merged
 
     def summary(self) -> dict[str, float | int | str]:
         late = np.asarray(self.late_ms or [0.0])
+        work = np.asarray(self.work_ms or [0.0])
         lat = np.asarray(self.latency_ms or [math.nan])
         return {
             "ticks": self.ticks,
@@ -137,6 +139,8 @@ class ExecutorStats:
             "jitter_ms_p50": float(np.percentile(late, 50)),
             "jitter_ms_p99": float(np.percentile(late, 99)),
             "jitter_ms_max": float(late.max()),
+            "tick_work_ms_p50": float(np.percentile(work, 50)),
+            "tick_work_ms_p99": float(np.percentile(work, 99)),
             "chunk_latency_ms_p50": float(np.nanpercentile(lat, 50)) if self.latency_ms else math.nan,
             "chunk_latency_ms_p99": float(np.nanpercentile(lat, 99)) if self.latency_ms else math.nan,
         }
@@ -441,6 +445,7 @@ class ChunkExecutor:
                 late -= skipped * period
             # the plan's tick times are wall-clock: keep tick k at wall_base + (k - base) * period
             self.step(now_ns=wall_base + (self._tick - base_tick) * period + late, late_ms=late / 1e6)
+            self.stats.work_ms.append((time.monotonic_ns() - now_mono) / 1e6)
             deadline += period
             if until is not None and until():
                 break

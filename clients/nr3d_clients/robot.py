@@ -97,7 +97,10 @@ class SimRobotConfig:
     camera_map: Mapping[str, str] | None = (
         None  # policy camera -> sim camera; None: same names, else by order
     )
-    can_timeout_s: float = 0.2
+    # The motors' CAN timeout counts *sim* time. On a starved host the real-time runner falls behind and then
+    # catches up in a burst, so sim time can jump by more than 0.2 s between two commands sent on the wall
+    # clock; 0.5 s keeps the firmware's protection without tripping on the simulator's own lag.
+    can_timeout_s: float = 0.5
     bridge_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
