@@ -73,12 +73,22 @@ def make_model(config: str, out: Path) -> tuple[Path, str]:
         return path, f"contract-standin ({type(e).__name__}: {str(e)[:120]})"
 
 
+def scene(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A camera-like image (smooth shading, a few objects, sensor noise): JPEG sizes like a real table scene."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([90 + 60 * yy / h, 80 + 40 * xx / w, 70 + 30 * (xx + yy) / (h + w)], axis=-1)
+    for _ in range(6):
+        y0, x0 = rng.integers(0, h - h // 5), rng.integers(0, w - w // 5)
+        img[y0 : y0 + h // 5, x0 : x0 + w // 6] = rng.uniform(20, 235, 3)
+    img += rng.normal(0, 7, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def frame_for(spec: PolicySpec, quality: int = 90):
     rng = np.random.default_rng(0)
     ims, k = [], {}
     for c in spec.cameras:
-        img = rng.integers(0, 256, (c.height, c.width, 3), dtype=np.uint8)
-        img = (img // 32 * 32).astype(np.uint8)  # blocky like a scene, not white noise: realistic JPEG sizes
+        img = scene(rng, c.height, c.width)
         ims.append(encode_image(img, c.name, "jpeg", quality))
         k[c.name] = intrinsics_from_fov(c.height, c.width, 60.0)
     state = np.zeros(spec.state_dim, np.float32)
@@ -93,15 +103,16 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
-def timed(pol, make, robot: str, n: int, seq0: int = 0) -> tuple[list[float], list[float], list[int]]:
-    e2e, inf, seqs = [], [], []
+def timed(pol, make, robot: str, n: int, seq0: int = 0) -> tuple[list[float], list[float], list[dict]]:
+    """n sequential requests: (end-to-end ms, server inference ms, server timing dicts)."""
+    e2e, inf, timings = [], [], []
     for i in range(n):
         t = time.perf_counter()
         ch = pol.infer_frame(make(robot, seq0 + i))
         e2e.append((time.perf_counter() - t) * 1e3)
         inf.append(ch.timing_ms.get("inference", float("nan")))
-        seqs.append(ch.seq)
-    return e2e, inf, seqs
+        timings.append(ch.timing_ms)
+    return e2e, inf, timings
 
 
 def rss_mb(pid: int) -> float:
@@ -163,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         hp = HttpPolicy(srv.url, timeout=30.0)
         timed(zp, make, "r0", 20)  # warm-up
         timed(hp, make, "r0", 20)
-        z_e2e, z_inf, _ = timed(zp, make, "r0", args.n)
-        h_e2e, h_inf, _ = timed(hp, make, "r0", args.n)
+        z_e2e, z_inf, z_tim = timed(zp, make, "r0", args.n)
+        h_e2e, h_inf, h_tim = timed(hp, make, "r0", args.n)
         single_p50 = pct(z_e2e, 50)
         seq_fps = 1e3 / float(np.mean(z_e2e))
 
@@ -220,11 +231,13 @@ def main(argv: list[str] | None = None) -> int:
             for t in ts:
                 t.join()
 
-        done = int(metric_value(srv.metrics(), "nr3d_batch_size_sum"))
-        burst(max(0, 1000 - done))
-        rss_1k = rss_mb(srv.proc.pid)
-        burst(max(0, args.rss_requests - 1000))
-        rss_10k = rss_mb(srv.proc.pid)
+        rss_1k = rss_10k = float("nan")
+        if args.rss_requests >= 1000:  # --rss-requests 0 skips this (slow models)
+            done = int(metric_value(srv.metrics(), "nr3d_batch_size_sum"))
+            burst(max(0, 1000 - done))
+            rss_1k = rss_mb(srv.proc.pid)
+            burst(max(0, args.rss_requests - 1000))
+            rss_10k = rss_mb(srv.proc.pid)
         for s in sessions:
             s.close()
         session.close()
@@ -246,6 +259,13 @@ def main(argv: list[str] | None = None) -> int:
                 "zenoh_overhead_ms_p50": round(
                     pct([e - i for e, i in zip(z_e2e, z_inf, strict=True)], 50), 3
                 ),
+                "server_decode_ms_p50": round(pct([t["decode"] for t in z_tim], 50), 3),
+                "zenoh_transport_ms_p50": round(
+                    pct([e - t["total"] for e, t in zip(z_e2e, z_tim, strict=True)], 50), 3
+                ),
+                "http_transport_ms_p50": round(
+                    pct([e - t["total"] for e, t in zip(h_e2e, h_tim, strict=True)], 50), 3
+                ),
                 "http_e2e_ms_p50": round(pct(h_e2e, 50), 3),
                 "http_e2e_ms_p99": round(pct(h_e2e, 99), 3),
                 "http_overhead_ms_p50": round(pct([e - i for e, i in zip(h_e2e, h_inf, strict=True)], 50), 3),
@@ -262,9 +282,9 @@ def main(argv: list[str] | None = None) -> int:
                 "lost": sum(sent) - answered,
                 "wrong_or_duplicated": sum(wrong),
                 "rss_requests": int(metric_value(srv.metrics(), "nr3d_batch_size_sum")),
-                "rss_mb_1k": round(rss_1k, 1),
-                "rss_mb_10k": round(rss_10k, 1),
-                "rss_growth_pct": round(100 * (rss_10k - rss_1k) / rss_1k, 2),
+                "rss_mb_1k": None if np.isnan(rss_1k) else round(rss_1k, 1),
+                "rss_mb_10k": None if np.isnan(rss_10k) else round(rss_10k, 1),
+                "rss_growth_pct": None if np.isnan(rss_1k) else round(100 * (rss_10k - rss_1k) / rss_1k, 2),
                 "cpu_count": os.cpu_count(),
             }
         )

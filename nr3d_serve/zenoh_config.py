@@ -82,11 +82,15 @@ def config_from_settings(settings: Any) -> zenoh.Config:
     )
 
 
-def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
+def set_key(conf: zenoh.Config, key: str, value: Any) -> None:
+    """Set one config key (``"connect/retry"``, ...) to a JSON-able value; a refusal is a ConfigError."""
     try:
         conf.insert_json5(key, json.dumps(value))
     except Exception as e:
         raise ConfigError(f"zenoh config: cannot set {key} = {value!r}: {e}") from e
+
+
+_insert = set_key  # the name the camera client already uses
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:

@@ -1,0 +1,53 @@
+"""The shared zenoh config builder: explicit endpoints, scouting off, a config file under the settings."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from nr3d_serve.errors import ConfigError
+from nr3d_serve.settings import Settings
+from nr3d_serve.zenoh_config import build_zenoh_config, config_from_settings, set_key
+
+
+def test_endpoints_mode_and_scouting() -> None:
+    c = build_zenoh_config("client", listen=None, connect="tcp/127.0.0.1:7447, tcp/127.0.0.1:7448")
+    assert json.loads(c.get_json("mode")) == "client"
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    set_key(c, "connect/retry", {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 1.5})
+    assert json.loads(c.get_json("connect/retry"))["period_max_ms"] == 200
+
+
+def test_config_file_is_the_base_and_settings_override_it(tmp_path: Path) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text(
+        '{ mode: "client", scouting: { multicast: { enabled: true } }, queries_default_timeout: 1234 }'
+    )
+    s = Settings(zenoh_config=f, zenoh_mode="peer", zenoh_listen=["tcp/127.0.0.1:0"])
+    c = config_from_settings(s)
+    assert json.loads(c.get_json("mode")) == "peer"
+    assert json.loads(c.get_json("queries_default_timeout")) == 1234
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"mode": "server"}, "zenoh mode 'server'"),
+        ({"connect": "127.0.0.1:7447"}, "not of the form <proto>/<address>"),
+        ({"config_file": "/nonexistent/z.json5"}, "does not exist"),
+    ],
+)
+def test_bad_values_are_config_errors(kwargs: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        build_zenoh_config(**kwargs)
+
+
+def test_a_broken_config_file_is_named(tmp_path: Path) -> None:
+    f = tmp_path / "broken.json5"
+    f.write_text("{ mode: ")
+    with pytest.raises(ConfigError, match=r"broken\.json5"):
+        build_zenoh_config(config_file=f)
