@@ -33,6 +33,11 @@ _LAZY: dict[str, str] = {
     "save_checkpoint": "nr3d_export.checkpoint",
     "load_checkpoint": "nr3d_export.checkpoint",
     "LoadedCheckpoint": "nr3d_export.checkpoint",
+    # ONNX export (torch, onnx)
+    "export_checkpoint": "nr3d_export.onnx_export",
+    "export_policy": "nr3d_export.onnx_export",
+    "ExportOptions": "nr3d_export.onnx_export",
+    "read_spec": "nr3d_export.onnx_export",
 }
 
 

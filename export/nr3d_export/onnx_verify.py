@@ -50,10 +50,16 @@ def check_model(model: onnx.ModelProto) -> None:
         raise ExportError(f"the exported graph failed onnx.checker: {e}") from e
 
 
-def make_session(model: onnx.ModelProto | bytes | str, threads: int = 1) -> ort.InferenceSession:
+def make_session(
+    model: onnx.ModelProto | bytes | str, threads: int = 1, spin: bool = True
+) -> ort.InferenceSession:
+    """A CPU session with ``threads`` intra-op threads; ``spin=False`` lets idle pool threads sleep instead of
+    busy-waiting (much better on a CPU shared with other busy processes, slightly slower on an idle one)."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
+    if not spin:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
 
