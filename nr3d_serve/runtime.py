@@ -34,6 +34,8 @@ from nr3d_serve.spec import ActionChunk, Observation, PolicySpec, intrinsics_fro
 SUPPORTED_FORMAT_VERSIONS = ("1",)
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 # JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they carry the image size
+# OpenCV >= 4.10 decodes straight to RGB (saves a colour-conversion pass); older ones decode BGR
+_IMREAD_FLAG = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -116,10 +118,10 @@ def decode_image(
         raise InputError(f"{what}: JPEG image is truncated (no end-of-image marker)")
     if fmt == "png" and b"IEND" not in data[-12:]:
         raise InputError(f"{what}: PNG image is truncated (no IEND chunk)")
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.shape[:2] != (h, w):
+    out = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAG)
+    if out is None or out.shape[:2] != (h, w):
         raise InputError(f"{what}: {fmt} image could not be decoded (corrupt data)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return out if _IMREAD_FLAG != cv2.IMREAD_COLOR else cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
 
 
 def frame_to_observation(frame: FrameMessage, max_pixels: int) -> Observation:

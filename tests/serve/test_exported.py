@@ -12,6 +12,7 @@ import pytest
 import zenoh
 from serve_helpers import Server, running_server
 
+from nr3d_serve.errors import TransportError
 from nr3d_serve.remote import HttpPolicy, ZenohPolicy
 from nr3d_serve.runtime import OnnxPolicy
 from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
@@ -68,7 +69,8 @@ def test_exported_diffusion_policy_gets_seeded_noise(tiny_onnx_diffusion: Path) 
 
 @pytest.fixture(scope="module")
 def server(tiny_onnx: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    with running_server({"NR3D_MODEL": str(tiny_onnx)}, tmp_path_factory.mktemp("exported") / "s.log") as srv:
+    env = {"NR3D_MODEL": str(tiny_onnx), "NR3D_ROBOTS": "koch1,koch2"}
+    with running_server(env, tmp_path_factory.mktemp("exported") / "s.log") as srv:
         yield srv
 
 
@@ -84,5 +86,8 @@ def test_exported_policy_served_over_http_and_zenoh_agree(server: Server, tiny_o
         assert a.seq == b.seq == 4
         np.testing.assert_allclose(a.actions, b.actions, rtol=1e-5, atol=1e-5)
         hp.close()
+        # NR3D_ROBOTS lists the robots served: another robot id finds no queryable
+        with pytest.raises(TransportError, match="no answer on nr3d/intruder/act"):
+            ZenohPolicy(session, "intruder", timeout=1.0).infer(o)
     finally:
         session.close()
