@@ -114,6 +114,8 @@ CUBE_R = _radius((CUBE_HALF, CUBE_HALF))
 BLOCK_R = _radius(BLOCK_HALF)
 ERASER_R = _radius(ERASER_HALF)
 BIN_R = _radius((BIN_INNER_HALF + BIN_WALL, BIN_INNER_HALF + BIN_WALL))
+# The open moving jaw reaches ~4 cm beside a grasped object: keep the other object out of its sweep.
+FINGER_SWEEP = 0.045
 
 
 # ------------------------------------------------------------------ placement
@@ -124,7 +126,7 @@ def _place_touch(sim: KochSim, rng: np.random.Generator) -> dict:
 
 
 def _place_stack(sim: KochSim, rng: np.random.Generator) -> dict:
-    cube, block = _two_apart(rng, (CUBE_R, BLOCK_R), CUBE_R + BLOCK_R + 0.02)
+    cube, block = _two_apart(rng, (CUBE_R, BLOCK_R), CUBE_R + BLOCK_R + FINGER_SWEEP)
     cyaw, byaw = rng.uniform(-math.pi / 4, math.pi / 4), rng.uniform(-math.pi / 2, math.pi / 2)
     _place_free(sim, "cube", np.array([cube[0], cube[1], CUBE_HALF]), cyaw)
     _place_free(sim, "block", np.array([block[0], block[1], BLOCK_HALF[2]]), byaw)
@@ -132,7 +134,7 @@ def _place_stack(sim: KochSim, rng: np.random.Generator) -> dict:
 
 
 def _place_bin(sim: KochSim, rng: np.random.Generator) -> dict:
-    eraser, bin_xy = _two_apart(rng, (ERASER_R, BIN_R), ERASER_R + BIN_R + 0.015)
+    eraser, bin_xy = _two_apart(rng, (ERASER_R, BIN_R), ERASER_R + BIN_R + FINGER_SWEEP)
     eyaw = rng.uniform(-math.pi / 2, math.pi / 2)
     _place_free(sim, "eraser", np.array([eraser[0], eraser[1], ERASER_HALF[2]]), eyaw)
     # The bin is a static body: move it in the model (the scene model is private to this sim).
