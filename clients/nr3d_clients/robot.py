@@ -187,7 +187,8 @@ class SimRobot(_BridgeRobot):
         from nr3d_clients.bridge import LATCHED
 
         self.stop()
-        info = self.sim.reset(task or self.config.task, seed)
+        # on the GL thread: a task with other objects loads another model, which closes the renderers
+        info = self._gl.submit(self.sim.reset, task or self.config.task, seed).result()
         # One substep so the motor firmware measures the new pose (the previous episode's command acts for
         # 2 ms only); then the bridge starts with the clock stopped and holds exactly where the arm is.
         self.sim.step(self.sim.model.opt.timestep)

@@ -290,3 +290,58 @@ def test_sim_eval_cli_reports_an_unreachable_service(capsys):
     )
     assert rc == 2
     assert "nr3d-sim eval:" in capsys.readouterr().err
+
+
+class ExpertPolicy:
+    """An oracle behind the Policy interface: the sim's scripted expert, planned once per episode, answered as
+    chunks of its time-indexed joint targets after a model-like delay; chunk step 0 is the plan's target for the
+    frame's capture time, the convention the executor aligns chunks by."""
+
+    def __init__(self, robot_ref: dict, chunk: int = 15, delay_s: float = 0.08) -> None:
+        from nr3d_serve.spec import CameraSpec, PolicySpec
+
+        joints = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+        self.spec = PolicySpec(
+            cameras=(CameraSpec("front", 48, 64),),
+            state_names=joints,
+            action_names=joints,
+            action_kinds=("continuous",) * 6,
+            chunk_size=chunk,
+            fps=30.0,
+        )
+        self.robot_ref, self.delay_s, self.plan, self.t0 = robot_ref, delay_s, None, 0
+
+    def reset(self) -> None:
+        self.plan = None
+
+    def infer(self, obs):
+        from nr3d_clients.sim.expert import make_expert
+
+        from nr3d_serve.spec import ActionChunk
+
+        if self.plan is None:  # the first frame of an episode: plan from the scene as it is now
+            ex = make_expert(self.robot_ref["robot"].sim)
+            self.plan = np.stack([ex.act() for _ in range(ex.total_ticks + 1)]).astype(np.float32)
+            self.t0 = obs.stamp_ns
+        time.sleep(self.delay_s)
+        k = max(0, round((obs.stamp_ns - self.t0) * 30 / 1e9))
+        idx = np.minimum(np.arange(k, k + self.spec.chunk_size), len(self.plan) - 1)
+        return ActionChunk(self.plan[idx], self.spec.action_names, obs.seq, obs.stamp_ns)
+
+
+def test_eval_counts_the_successes_of_an_oracle_policy_run_through_async_chunks(capsys):
+    from nr3d_clients.sim.evaluate import EvalConfig, evaluate
+
+    ref: dict = {}
+    policy = ExpertPolicy(ref)
+    ref["robot"] = robot = SimRobot(policy.spec, SimRobotConfig(task="touch_cube"))
+    try:
+        summary = evaluate(
+            policy, EvalConfig(task="touch_cube", episodes=2, seed=5, merge="latest"), robot=robot
+        )
+    finally:
+        robot.close()
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split(": ")[1].split()[0] for ln in lines] == ["success", "success"], lines
+    assert summary == {"task": "touch_cube", "episodes": 2, "successes": 2, "success_rate": 1.0, "seed": 5,
+                       "model_id": "nr3d"}  # fmt: skip

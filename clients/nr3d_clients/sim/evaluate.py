@@ -80,8 +80,8 @@ def run_episode(
 ) -> tuple[bool, dict[str, Any]]:
     """One closed-loop episode; returns (success, figures)."""
     task = _task(config.task)
+    policy.reset()  # before the bridge starts: once it has, the motors need a command every tick
     robot.reset(scene_seed, config.task)
-    policy.reset()
     limit = config.time_limit_s if config.time_limit_s is not None else float(task.time_limit_s)
     ex = ChunkExecutor(
         policy,
@@ -123,11 +123,19 @@ def run_episode(
 
 
 def evaluate(
-    policy: Policy, config: EvalConfig, on_episode: Callable[[str], None] | None = print
+    policy: Policy,
+    config: EvalConfig,
+    on_episode: Callable[[str], None] | None = print,
+    robot: SimRobot | None = None,
 ) -> dict[str, Any]:
-    """Run ``config.episodes`` episodes; returns the summary (task, episodes, successes, success_rate, seed)."""
+    """Run ``config.episodes`` episodes; returns the summary (task, episodes, successes, success_rate, seed).
+
+    ``robot``: a SimRobot to use (kept open); by default one is built for the policy's cameras and closed.
+    """
     _task(config.task)  # an unknown task fails before the sim is built
-    robot = SimRobot(policy.spec, SimRobotConfig(task=config.task, fov_deg=config.fov_deg))
+    own = robot is None
+    if robot is None:
+        robot = SimRobot(policy.spec, SimRobotConfig(task=config.task, fov_deg=config.fov_deg))
     results = []
     try:
         for ep in range(config.episodes):
@@ -140,7 +148,8 @@ def evaluate(
                     + " ".join(f"{k}={v}" for k, v in fig.items())
                 )
     finally:
-        robot.close()
+        if own:
+            robot.close()
     n_ok = int(np.sum(results))
     return {
         "task": config.task,
