@@ -226,6 +226,11 @@ class ChunkExecutor:
                 f"executor: chunk of shape {a.shape} (finite: {bool(np.all(np.isfinite(a)))}) does not match"
                 f" the policy's (chunk, {self.spec.action_dim}) finite actions; refusing it"
             )
+        if chunk.names and tuple(chunk.names) != tuple(self.spec.action_names):
+            raise Nr3dError(
+                f"executor: chunk actions are named {list(chunk.names)}, the policy's are"
+                f" {list(self.spec.action_names)}; refusing it"
+            )
         max_age_ns = self.config.max_frame_age_s * 1e9
         with self._lock:
             if self._t0_ns is None:

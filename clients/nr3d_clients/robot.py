@@ -254,7 +254,7 @@ class RealRobot(_BridgeRobot):
                 self.sources.append(
                     open_source(src, cam.name, intrinsics=k, fov_deg=fov_deg, timeout_s=timeout_s)
                 )
-            self.bridge = Bridge(bridge_config, bridge_config)
+            self.bridge = Bridge(bridge_config)  # opens the configured adapter
         except BaseException:
             for s in self.sources:
                 s.close()

@@ -119,3 +119,42 @@ def test_render_source_that_stops_is_reported():
     src.failed = "cable unplugged"
     with pytest.raises(TransportError, match="camera 'top' stopped delivering: cable unplugged"):
         src.read()
+
+
+def test_real_robot_reads_its_cameras_and_the_bridge_state(video):
+    """RealRobot wiring on a virtual CAN bus: simulated motor firmware (no physics) answers the real Bridge."""
+    import can
+    from nr3d_clients.arm_config import KOCH_JOINTS, koch_bridge_config, koch_sim_motor_configs
+    from nr3d_clients.robot import RealRobot
+    from nr3d_clients.sim.can_motors import SimMotorBank
+
+    spec = PolicySpec(
+        cameras=(CameraSpec("front", 24, 32),),
+        state_names=KOCH_JOINTS,
+        action_names=KOCH_JOINTS,
+        action_kinds=("continuous",) * 6,
+        chunk_size=4,
+        fps=30.0,
+    )
+    channel = f"test-real-robot-{id(spec)}"
+    motor_bus = can.Bus(interface="virtual", channel=channel)
+    bank = SimMotorBank(motor_bus, koch_sim_motor_configs(can_timeout_s=0.0), clock=time.monotonic)
+    bank.start()
+    bank.update_measurement(np.full(6, 0.1), np.zeros(6), np.zeros(6))
+    robot = RealRobot(
+        spec, [str(video)], koch_bridge_config(interface="virtual", channel=channel), fov_deg=50.0
+    )
+    try:
+        robot.start()
+        obs = robot.observe()
+        assert obs.images["front"].shape == (24, 32, 3)
+        np.testing.assert_allclose(
+            obs.state, np.full(6, 0.1), atol=1e-3
+        )  # measured over CAN (16-bit position)
+        robot.send_target(np.full(6, 0.15))
+        robot.tick()
+        assert bank.last_command("shoulder_pan").p > 0.1  # the target reached the motor, step-limited
+    finally:
+        robot.close()
+        bank.stop()
+        motor_bus.shutdown()

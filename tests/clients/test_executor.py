@@ -212,6 +212,9 @@ def test_bad_chunks_are_refused():
     wrong = ActionChunk(actions=np.zeros((10, 3), np.float32), names=("a", "b", "c"))
     with pytest.raises(Exception, match=r"\(chunk, 2\)"):
         ex.add_chunk(wrong, T0, now_ns=T0)
+    renamed = ActionChunk(actions=np.zeros((10, 2), np.float32), names=("b", "a"))
+    with pytest.raises(Exception, match=r"named \['b', 'a'\]"):
+        ex.add_chunk(renamed, T0, now_ns=T0)
     assert ex.step(now_ns=T0).action is None and sent == []
 
 
