@@ -99,6 +99,48 @@ def frame_for(spec: PolicySpec, quality: int = 90):
     return make, sum(len(i.data) for i in ims)
 
 
+def multipart_e2e(url: str, frame: FrameMessage, n: int) -> list[float]:
+    """n sequential ``multipart/form-data`` POSTs (the curl-style API) on one kept-alive connection."""
+    import http.client
+    import urllib.parse
+
+    boundary = "nr3dbenchboundary"
+    parts = [(im.camera, im.data, "image/jpeg") for im in frame.images]
+    parts.append(("state", json.dumps(frame.state.tolist()).encode(), "application/json"))
+    parts.append(
+        (
+            "intrinsics",
+            json.dumps({k: v.tolist() for k, v in frame.intrinsics.items()}).encode(),
+            "application/json",
+        )
+    )
+    body = (
+        b"".join(
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{name}"\r\n'
+            f"Content-Type: {ctype}\r\n\r\n".encode()
+            + data
+            + b"\r\n"
+            for name, data, ctype in parts
+        )
+        + f"--{boundary}--\r\n".encode()
+    )
+    u = urllib.parse.urlsplit(url)
+    conn = http.client.HTTPConnection(u.hostname, u.port, timeout=30)
+    headers = {"Content-Type": f"multipart/form-data; boundary={boundary}"}
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        conn.request("POST", "/v1/act", body=body, headers=headers)
+        r = conn.getresponse()
+        data = r.read()
+        if r.status != 200:
+            raise RuntimeError(f"multipart request failed: {r.status} {data[:200]!r}")
+        json.loads(data)
+        out.append((time.perf_counter() - t) * 1e3)
+    conn.close()
+    return out
+
+
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
@@ -153,6 +195,27 @@ def main(argv: list[str] | None = None) -> int:
         local.infer_prepared(*prep)
     direct = [local.infer_prepared(*prep).timing_ms["inference"] for _ in range(min(args.n, 100))]
     local.close()
+    # can batching pay at all? per-sample time of one run of max_batch requests, same process, same threads
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = args.threads
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sess = ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
+    names = {i.name for i in sess.get_inputs()}
+    b = args.max_batch
+    feeds = {"images": np.stack([prep[0]] * b), "intrinsics": np.stack([prep[1]] * b)}
+    if "state" in names:
+        feeds["state"] = np.stack([prep[2]] * b)
+    if "noise" in names:
+        feeds["noise"] = np.zeros((b, spec.chunk_size, spec.action_dim), np.float32)
+    sess.run(None, feeds)
+    reps = max(2, min(10, args.n // 10))
+    t = time.perf_counter()
+    for _ in range(reps):
+        sess.run(None, feeds)
+    batch_per_sample = (time.perf_counter() - t) * 1e3 / (reps * b)
+    del sess
 
     env = {
         "NR3D_MODEL": str(model),
@@ -176,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         timed(hp, make, "r0", 20)
         z_e2e, z_inf, z_tim = timed(zp, make, "r0", args.n)
         h_e2e, h_inf, h_tim = timed(hp, make, "r0", args.n)
+        mp_e2e = multipart_e2e(srv.url, make("r0", 0), args.n)
         single_p50 = pct(z_e2e, 50)
         seq_fps = 1e3 / float(np.mean(z_e2e))
 
@@ -254,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                 "n": args.n,
                 "model_ms_p50": round(model_p50, 3),
                 "model_direct_ms_p50": round(pct(direct, 50), 3),
+                f"model_direct_ms_per_sample_b{args.max_batch}": round(batch_per_sample, 3),
                 "zenoh_e2e_ms_p50": round(single_p50, 3),
                 "zenoh_e2e_ms_p99": round(pct(z_e2e, 99), 3),
                 "zenoh_overhead_ms_p50": round(
@@ -268,6 +333,7 @@ def main(argv: list[str] | None = None) -> int:
                 ),
                 "http_e2e_ms_p50": round(pct(h_e2e, 50), 3),
                 "http_e2e_ms_p99": round(pct(h_e2e, 99), 3),
+                "http_multipart_e2e_ms_p50": round(pct(mp_e2e, 50), 3),
                 "http_overhead_ms_p50": round(pct([e - i for e, i in zip(h_e2e, h_inf, strict=True)], 50), 3),
                 "robots": len(pols),
                 "sequential_fps": round(seq_fps, 2),
