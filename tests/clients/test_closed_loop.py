@@ -143,6 +143,7 @@ def test_served_policy_moves_the_arm_and_a_stopped_camera_holds_it(session, robo
     moved = q1 - q0
     assert np.all(np.sign(moved[asked]) == np.sign((target - q0)[asked])), (q0, q1, target)
     assert np.all(np.abs(moved[asked]) > 0.05), (q0, q1, target)
+    assert np.max(np.abs(q1 - target)) < 0.1, (q1, target)  # ... and got there (gravity leaves a small error)
 
     # the camera stops delivering: no more requests succeed, the plan runs out, the arm holds still
     robot.sources[0].failed = "unplugged"
