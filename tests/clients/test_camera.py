@@ -158,3 +158,20 @@ def test_real_robot_reads_its_cameras_and_the_bridge_state(video):
         robot.close()
         bank.stop()
         motor_bus.shutdown()
+
+
+def test_the_robot_side_never_imports_torch_or_onnxruntime():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from nr3d_clients import camera, executor, robot\n"
+        "from nr3d_clients.sim import evaluate\n"
+        "from nr3d_serve.spec import Observation\n"
+        "camera.encode_observation(Observation({'a': np.zeros((8, 8, 3), np.uint8)}, np.zeros(2), stamp_ns=1), 'r')\n"
+        "print(sorted(m for m in ('torch', 'onnxruntime') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
