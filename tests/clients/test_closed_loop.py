@@ -346,3 +346,14 @@ def test_eval_counts_the_successes_of_an_oracle_policy_run_through_async_chunks(
     assert [ln.split(": ")[1].split()[0] for ln in lines] == ["success", "success"], lines
     assert summary == {"task": "touch_cube", "episodes": 2, "successes": 2, "success_rate": 1.0, "seed": 5,
                        "model_id": "nr3d"}  # fmt: skip
+
+
+def test_nr3d_camera_refuses_a_source_count_that_does_not_match_the_policy(service, video, capsys):
+    from nr3d_clients.camera import main
+
+    rc = main(
+        ["--source", str(video), "--robot-id", "one-cam", "--zenoh-connect", service.endpoint, "--fov", "60"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "['front', 'side']" in err and "got 1" in err
