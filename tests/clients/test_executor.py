@@ -289,3 +289,39 @@ def test_a_late_tick_does_not_run_a_prediction_that_went_stale_meanwhile():
     # tick 3 is scheduled 99.99 ms after the frame (fresh) but the ticker wakes 5 ms late: now it is stale
     late = ex.step(now_ns=T0 + 3 * PERIOD + 5_000_000)
     assert late.action is None and len(sent) == 3
+
+
+def test_a_policy_at_another_rate_is_resampled_to_the_control_ticks():
+    clock, sent = Clock(), []
+    spec = make_spec(chunk=4, fps=10.0)  # one step per 100 ms, the executor ticks every 33 ms
+    ex = make_executor(TaggedPolicy(spec), clock, sent, merge="latest", request_threshold=0.0)
+    assert ex.chunk_ticks == 12
+    ex.add_chunk(
+        TaggedPolicy(spec).infer(Observation(images={}, state=np.zeros(2), stamp_ns=T0)), T0, now_ns=T0
+    )
+    steps = [ex.step(now_ns=T0 + k * PERIOD).action[1] for k in range(11)]
+    # nearest step in time: ticks at 0, 33, 67, 100, ... ms run steps 0, 0, 1, 1, 1, 2, ...
+    assert steps == [0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+
+
+def test_the_ticker_counts_missed_ticks_instead_of_bursting():
+    sent: list[np.ndarray] = []
+    stall = {"once": True}
+
+    def on_tick() -> None:
+        if stall["once"]:
+            stall["once"] = False
+            time.sleep(0.12)  # one tick's work overruns by ~3.5 periods
+
+    ex = ChunkExecutor(
+        TaggedPolicy(make_spec(chunk=60)),
+        lambda: Observation(images={}, state=np.zeros(2), stamp_ns=time.time_ns()),
+        sent.append,
+        ExecutorConfig(merge="latest"),
+        on_tick=on_tick,
+    )
+    stats = ex.run(duration_s=0.6)
+    ex.stop()
+    assert 2 <= stats.missed_ticks <= 4
+    assert stats.ticks + stats.missed_ticks in range(17, 20)  # 0.6 s at 30 Hz, the schedule kept
+    assert max(stats.late_ms) < 33.4  # after skipping, the next tick is on its own deadline again
