@@ -26,43 +26,38 @@ import torch
 from nr3d_export.onnx_export import ExportOptions, dataset_feeds, export_checkpoint
 from nr3d_export.onnx_graph import count_flops
 from nr3d_export.onnx_verify import make_session
-from nr3d_export.quantize import DEFAULT_RECIPE, Int8Recipe, action_error, quantize
+from nr3d_export.quantize import DEFAULT_RECIPE, SENSITIVE_PATTERNS, Int8Recipe, action_error, quantize
 
 STUDY: tuple[Int8Recipe, ...] = (
+    # the naive pass the issue warns about: every op, per-tensor, no exclusions, no pre-processing
     Int8Recipe(
-        "qdq_all_pertensor",
-        op_types=None,
-        per_channel=False,
-        exclude_first_conv=False,
-        exclude_sensitive=False,
-        preprocess=False,
+        "qdq_all_ops_pertensor", op_types=None, per_channel=False, exclude_patterns=(), preprocess=False
     ),
-    Int8Recipe("qdq_all_pc", op_types=None, exclude_first_conv=False, exclude_sensitive=False),
-    Int8Recipe("qdq_conv_matmul_pc_noexcl", exclude_first_conv=False, exclude_sensitive=False),
+    Int8Recipe("qdq_all_ops_pc", op_types=None, exclude_patterns=()),
+    Int8Recipe("qdq_cmg_pc_noexcl", exclude_patterns=()),
     DEFAULT_RECIPE,
+    Int8Recipe("qdq_cmg_pc_excl_stem", exclude_first_conv=True),
+    Int8Recipe("qdq_cmg_pc_no_depthnet", exclude_patterns=(r"/depth_net/", *SENSITIVE_PATTERNS)),
     Int8Recipe("qdq_conv_only_pc", op_types=("Conv",)),
-    Int8Recipe("qdq_conv_matmul_pc_u8", activation="u8"),
-    Int8Recipe("qdq_conv_matmul_pc_rr", reduce_range=True),
-    Int8Recipe("qop_conv_matmul_pc_u8", quant_format="qoperator", activation="u8"),
+    Int8Recipe("qdq_cmg_pc_u8", activation="u8"),
+    Int8Recipe("qdq_cmg_pc_reduce_range", reduce_range=True),
+    Int8Recipe("qdq_cmg_pc_no_preprocess", preprocess=False),
+    Int8Recipe("qop_cmg_pc_u8", quant_format="qoperator", activation="u8"),
 )
 
 
-def timeit(fn, runs: int, warmup: int = 3) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    ts = []
+def interleaved(runners: dict, runs: int, warmup: int = 2) -> dict[str, list[float]]:
+    """``runs`` rounds, each timing every runner once (ms)."""
+    for fn in runners.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in runners}
     for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return ts
-
-
-def matmul_gflops(threads: int, n: int = 2048, runs: int = 10) -> float:
-    torch.set_num_threads(threads)
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    ts = timeit(lambda: torch.mm(a, b), runs)
-    return 2.0 * n**3 / (np.median(ts) / 1e3) / 1e9
+        for k, fn in runners.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--calib-samples", type=int, default=16)
     p.add_argument("--int8-study", action="store_true", help="also quantise and time every recipe of STUDY")
+    p.add_argument("--study-only", help="comma-separated recipe names: study only these")
     p.add_argument(
         "--no-spin",
         action="store_true",
@@ -119,48 +115,62 @@ def main(argv: list[str] | None = None) -> int:
 
         policy = load_checkpoint(ckpt).policy.eval()
         tin = {k: torch.from_numpy(v) for k, v in feeds.items()}
-        with torch.inference_mode():
-            torch_ms = timeit(
-                lambda: policy(
-                    tin["images"],
-                    tin["intrinsics"],
-                    tin.get("state"),
-                    *([tin["noise"]] if "noise" in tin else []),
-                ),
-                args.runs,
-            )
+        targs = (
+            tin["images"],
+            tin["intrinsics"],
+            tin.get("state"),
+            *([tin["noise"]] if "noise" in tin else []),
+        )
         fp32 = res.onnx_path.read_bytes()
         sess = make_session(fp32, args.threads, spin)
         t_load = time.perf_counter()
         make_session(fp32, args.threads, spin)
         load_ms = (time.perf_counter() - t_load) * 1e3
-        ort_ms = timeit(lambda: sess.run(None, feeds), args.runs)
 
         t0 = time.perf_counter()
         int8 = quantize(fp32, calib, DEFAULT_RECIPE, log=lambda *_: None)
         quant_s = time.perf_counter() - t0
         s8 = make_session(int8, args.threads, spin)
-        int8_ms = timeit(lambda: s8.run(None, feeds), args.runs)
         err = action_error(fp32, int8, calib, spec.action_kinds)
 
+        def run_torch() -> None:
+            with torch.inference_mode():
+                policy(*targs)
+
+        mm_a, mm_b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+        runners = {
+            "torch": run_torch,
+            "ort": lambda: sess.run(None, feeds),
+            "int8": lambda: s8.run(None, feeds),
+            "matmul": lambda: torch.mm(mm_a, mm_b),
+        }
         study = {}
         if args.int8_study:
+            only = set(args.study_only.split(",")) if args.study_only else None
             for r in STUDY:
+                if only is not None and r.name not in only:
+                    continue
                 try:
                     q = quantize(fp32, calib, r, log=lambda *_: None)
                     sq = make_session(q, args.threads, spin)
                     e = action_error(fp32, q, calib, spec.action_kinds)
-                    study[r.name] = {
-                        "ms_p50": float(np.median(timeit(lambda sq=sq: sq.run(None, feeds), args.runs))),
-                        "action_error_max": e["max"],
-                        "binary_flip_rate": e["binary_flip_rate"],
-                    }
+                    study[r.name] = {"action_error_max": e["max"], "binary_flip_rate": e["binary_flip_rate"]}
+                    runners[f"study:{r.name}"] = lambda sq=sq: sq.run(None, feeds)
                 except Exception as ex:  # a recipe the quantiser rejects is a result too
                     study[r.name] = {"error": f"{type(ex).__name__}: {ex}"[:200]}
+        # interleaved rounds (one run of each per round): a load change on the shared machine hits every
+        # contender alike, so the ratios stay meaningful even when the absolute times drift
+        times = interleaved(runners, args.runs)
+        med = {k: float(np.median(v)) for k, v in times.items()}
+        for name in study:
+            if f"study:{name}" in med:
+                study[name]["ms_p50"] = med[f"study:{name}"]
+                study[name]["speedup_vs_fp32"] = med["ort"] / med[f"study:{name}"]
 
         flops = count_flops(onnx.load_from_string(fp32), batch=1)
-        mm = matmul_gflops(args.threads)
-        t50, o50, i50 = (float(np.median(x)) for x in (torch_ms, ort_ms, int8_ms))
+        mm = 2.0 * 2048**3 / (med["matmul"] / 1e3) / 1e9
+        t50, o50, i50 = med["torch"], med["ort"], med["int8"]
+        ort_ms = times["ort"]
         out = {
             "config": args.config if args.ckpt is None else str(args.ckpt),
             "head": spec.head,

@@ -243,7 +243,9 @@ def dataset_feeds(root: Path, spec: PolicySpec, n: int, seed: int = 0, batch: in
     """Up to ``n`` real observations (spread over the dataset) as feed dicts at the model's input size."""
     from .onnx_data import dataset_observations
 
-    obs = dataset_observations(root, spec, n)
+    # datasets without intrinsics: the field of view the policy was trained with (its config), else 60 degrees
+    fov = (spec.extra.get("config") or {}).get("policy", spec.extra.get("config") or {}).get("fov_deg")
+    obs = dataset_observations(root, spec, n, fov_deg=fov)
     rng = np.random.default_rng(seed)
     out = []
     for i in range(0, len(obs["images"]), batch):
@@ -365,7 +367,11 @@ def export_policy(
         if bad:
             raise ExportError(
                 f"parity check failed for {out_path.name}: "
-                + "; ".join(f"{r.source}: max abs error {r.max_abs_error:.3g} > {r.tol:g}" for r in bad)
+                + "; ".join(
+                    f"{r.source}: max abs error {r.max_abs_error:.3g} (bound {r.tol:g}),"
+                    f" {r.binary_mismatches} binary mismatches"
+                    for r in bad
+                )
                 + " (nothing written)"
             )
     info = {
@@ -406,9 +412,16 @@ def export_policy(
         )
         result.int8_path = out_path.with_name(out_path.name.removesuffix(".onnx") + ".int8.onnx")
         files.append((result.int8_path, int8_model.SerializeToString()))
-    for path, data in files:
-        atomic_write_bytes(path, data)
-        log(f"wrote {path} ({len(data) / 1e6:.1f} MB)")
+    written: list[Path] = []
+    try:
+        for path, data in files:
+            atomic_write_bytes(path, data)
+            written.append(path)
+            log(f"wrote {path} ({len(data) / 1e6:.1f} MB)")
+    except BaseException:  # all or nothing: no fp32 file without the int8 file that was asked for
+        for path in written:
+            path.unlink(missing_ok=True)
+        raise
     if opts.triton is not None:
         from .triton import write_triton_repository
 

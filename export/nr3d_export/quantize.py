@@ -3,8 +3,8 @@
 A naive QDQ pass (every operator, per-tensor) can run slower than fp32 on x86 CPUs: every quantised elementwise op
 adds a QuantizeLinear/DequantizeLinear pair and the fp32 <-> int8 traffic eats the VNNI gain. A recipe therefore
 says which operator types are quantised (Conv/MatMul/Gemm are where the FLOPs are) and which nodes stay fp32 (the
-first conv, whose input is the raw [0,1] image; the depth net's min-max normalisation, which divides by a data
-range and would amplify int8 error; attention softmax). ``bench/export_latency.py --int8-study`` times the
+depth net's output conv, whose disparity range is min-max normalised away and would amplify int8 error; the
+3-D branch's first conv on metric XYZ; attention softmax and normalisations are never quantised). ``bench/export_latency.py --int8-study`` times the
 recipes; the default below is the one that measured fastest with a small action error (docs/export.md).
 """
 
@@ -32,24 +32,28 @@ from nr3d_serve.errors import ExportError
 
 from .onnx_verify import Feeds, make_session
 
-# node-name patterns (TorchScript exporter names nodes after the module path) kept fp32 by ``exclude_sensitive``
-SENSITIVE_PATTERNS: tuple[str, ...] = (r"depth", r"[Ss]oftmax", r"pseudo")
+# Nodes kept fp32 by default (node names follow the module path under the TorchScript exporter):
+# the depth net's last conv, whose disparity is min-max normalised by the pseudo point generator (Eq. 1: a
+# quantisation step of the disparity range becomes a depth step), and the 3-D branch's first conv, whose input is
+# the metric XYZ map rather than an 8-bit image. Softmax, LayerNorm and the min-max Reduce ops are never
+# quantised because only Conv/MatMul/Gemm are.
+SENSITIVE_PATTERNS: tuple[str, ...] = (r"/depth_net/out/", r"/backbone_3d/(conv1|stem\.0|patch)")
 
 
 @dataclass(frozen=True)
 class Int8Recipe:
     """How to quantise: format, operator types, weight granularity and which nodes stay fp32."""
 
-    name: str = "qdq_conv_matmul_pc"
+    name: str = "qdq_cmg_pc_excl"
     quant_format: str = "qdq"  # "qdq" or "qoperator"
     op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
     per_channel: bool = True
     reduce_range: bool = False
     activation: str = "s8"  # "s8" or "u8"
-    exclude_first_conv: bool = True
-    exclude_sensitive: bool = True  # nodes matching SENSITIVE_PATTERNS stay fp32
+    exclude_first_conv: bool = False  # the first Conv of the graph (the RGB stem)
+    exclude_patterns: tuple[str, ...] = SENSITIVE_PATTERNS  # node-name regexes kept fp32
     preprocess: bool = True  # quant_pre_process: shape inference + ORT's basic optimisation before quantising
-    calibrate: str = "minmax"  # "minmax" or "entropy" / "percentile"
+    calibrate: str = "minmax"  # "minmax", "entropy" or "percentile"
     extra: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
 
 
@@ -78,8 +82,8 @@ def _excluded_nodes(model: onnx.ModelProto, recipe: Int8Recipe) -> list[str]:
         first = next((n for n in model.graph.node if n.op_type == "Conv"), None)
         if first is not None:
             names.append(first.name)
-    if recipe.exclude_sensitive:
-        pat = re.compile("|".join(SENSITIVE_PATTERNS))
+    if recipe.exclude_patterns:
+        pat = re.compile("|".join(recipe.exclude_patterns))
         names += [n.name for n in model.graph.node if pat.search(n.name) and n.name not in names]
     return names
 
