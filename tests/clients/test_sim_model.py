@@ -131,3 +131,11 @@ def test_realtime_runner_never_runs_ahead_of_the_wall_clock():
     assert 0.0 < advanced <= wall + 0.01
     with pytest.raises(ConfigError):
         RealtimeRunner(sim, rate=float("nan"))
+
+
+def test_realtime_runner_reports_a_physics_error_from_its_thread():
+    sim = KochSim("touch_cube", image_size=(32, 40), torque_source=_Counting(np.full(6, np.nan)))
+    runner = RealtimeRunner(sim).start()
+    time.sleep(0.1)
+    with pytest.raises(InputError, match="finite"):
+        runner.stop()

@@ -250,7 +250,7 @@ def record(cfg: RecordConfig, progress: bool = True) -> RecordResult:
     return result
 
 
-def record_episodes_success(
+def expert_successes(
     task: str, seeds: Sequence[int], drive: str = "pd", image_size: tuple[int, int] = (64, 80)
 ) -> list[bool]:
     """Run the expert (no recording) on ``seeds``; the success of each (for benches and tests)."""
