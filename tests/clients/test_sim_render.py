@@ -95,3 +95,11 @@ def test_an_object_to_the_cameras_right_appears_at_larger_u(sim, cam):
         assert len(xs) > 3
         us.append(xs.mean())
     assert us[1] > us[0] + 3
+
+
+def test_every_depth_pixel_lands_on_the_scene_not_the_far_plane():
+    s = KochSim("place_in_bin", image_size=(H, W), fovy_deg=70.0)
+    for cam in s.camera_names:
+        d = s.render_depth(cam)
+        assert np.all(np.isfinite(d)) and d.min() > 0.05 and d.max() < 3.0, (cam, d.min(), d.max())
+    s.close()

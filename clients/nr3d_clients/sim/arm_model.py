@@ -266,6 +266,18 @@ def _object_xml(name: str) -> str:
     return f'<body name="bin" pos="0.08 0.15 0">{geoms}</body>'
 
 
+def _room_xml() -> str:
+    """Walls around the 3 m table, visual only: every camera ray ends on a surface within ~3 m, so ground-truth
+    depth has no far-plane "sky" values (like a real room) and pseudo point clouds stay bounded."""
+    c, half, h = 0.15, 1.5, 0.6  # table centre y, table half size, wall half height
+    walls = [(f"0 {c - half} {h}", f"{half} 0.01 {h}"), (f"0 {c + half} {h}", f"{half} 0.01 {h}"),
+             (f"{-half} {c} {h}", f"0.01 {half} {h}"), (f"{half} {c} {h}", f"0.01 {half} {h}")]  # fmt: skip
+    return "".join(
+        f'<geom type="box" pos="{p}" size="{sz}" material="wall" contype="0" conaffinity="0"/>'
+        for p, sz in walls
+    )
+
+
 def build_mjcf(config: ArmSceneConfig | None = None) -> str:
     """The scene's MJCF text: table, arm, torque motors, the task's objects and the cameras."""
     cfg = config or ArmSceneConfig()
@@ -282,20 +294,22 @@ def build_mjcf(config: ArmSceneConfig | None = None) -> str:
     return f"""<mujoco model="nr3d_koch_sim">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-  <visual><global offwidth="1280" offheight="960"/><map znear="0.01" zfar="50"/>
+  <visual><global offwidth="1280" offheight="960"/><map znear="0.005" zfar="1.5"/>
     <quality shadowsize="{1024 if cfg.shadows else 0}"/></visual>
   <default><geom solref="0.005 1" solimp="0.95 0.99 0.001"/></default>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" width="256"
              height="256"/>
-    <material name="table" texture="grid" texrepeat="8 8"/>
+    <material name="table" texture="grid" texrepeat="24 24"/>
+    <material name="wall" rgba="0.78 0.78 0.74 1"/>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.75 0.8 0.85" rgb2="0.35 0.38 0.42" width="64"
              height="64"/>
   </asset>
   <worldbody>
     <light pos="0.3 0.5 1.2" dir="-0.25 -0.4 -1" diffuse="0.7 0.7 0.7" castshadow="{str(cfg.shadows).lower()}"/>
     <light pos="-0.4 -0.2 1.0" dir="0.3 0.2 -1" diffuse="0.35 0.35 0.35" castshadow="false"/>
-    <geom name="table" type="box" size="0.5 0.5 0.02" pos="0 0.15 -0.02" material="table" friction="0.6 0.01 0.001"/>
+    <geom name="table" type="box" size="1.5 1.5 0.02" pos="0 0.15 -0.02" material="table" friction="0.6 0.01 0.001"/>
+    {_room_xml()}
     {cams}
     {_arm_xml()}
     {objects}
