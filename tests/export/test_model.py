@@ -135,7 +135,7 @@ def test_diffusion_forward_is_the_ddim_loop_of_denoise_step() -> None:
     b = make_batch(cfg)
     noise = torch.randn(2, cfg.chunk_size, cfg.action_dim)
     ts = policy.ddim_timesteps()
-    assert ts == sorted(ts, reverse=True) and len(ts) == cfg.ddim_steps and ts[-1] == 0
+    assert ts == sorted(ts, reverse=True) and len(ts) == cfg.ddim_steps and ts[0] == cfg.diffusion_steps - 1
     with torch.no_grad():
         a1 = policy(b["images"], b["intrinsics"], b["state"], noise)
         cond = policy.encode_obs(b["images"], b["intrinsics"], b["state"])

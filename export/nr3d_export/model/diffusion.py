@@ -28,9 +28,14 @@ def squared_cosine_alphas_cumprod(steps: int, s: float = 0.008, max_beta: float 
 
 
 def ddim_timesteps(train_steps: int, sample_steps: int) -> list[int]:
-    """Evenly spaced ("leading") DDIM timesteps, descending: e.g. 100, 10 -> [90, 80, ..., 0]."""
-    stride = train_steps // sample_steps
-    return [i * stride for i in range(sample_steps)][::-1]
+    """Evenly spaced ("trailing") DDIM timesteps, descending, starting at T - 1: e.g. 100, 10 -> [99, 89, ..., 9].
+
+    Sampling starts from pure noise, so the first step must be the noisiest training step: the "leading"
+    spacing [90, 80, ..., 0] would hand the network pure noise labelled alpha_bar(90) (alpha_bar = 0.02 at
+    T = 100, S = 10; 0.05 at S = 8, and far more at small T), which biases the first x0 estimate.
+    """
+    step = train_steps / sample_steps
+    return [round(train_steps - i * step) - 1 for i in range(sample_steps)]
 
 
 class StepEmbedding(nn.Module):

@@ -122,10 +122,7 @@ class Nr3dPolicy(nn.Module):
             )
             ab = squared_cosine_alphas_cumprod(cfg.diffusion_steps)
             ts = ddim_timesteps(cfg.diffusion_steps, cfg.ddim_steps)
-            prev = [
-                ab[t - cfg.diffusion_steps // cfg.ddim_steps].item() if i + 1 < len(ts) else 1.0
-                for i, t in enumerate(ts)
-            ]
+            prev = [ab[t].item() for t in ts[1:]] + [1.0]  # after the last step: the clean sample
             self.register_buffer("alphas_cumprod", ab.float(), persistent=False)  # (T_train,)
             self.register_buffer("ddim_t", torch.tensor(ts, dtype=torch.long), persistent=False)  # (S,)
             self.register_buffer("ddim_ab", ab[ts].float(), persistent=False)  # (S,)
