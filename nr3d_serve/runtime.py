@@ -15,11 +15,12 @@ diffusion heads (x_T of the DDIM sampler, drawn here from a seeded generator); o
 from __future__ import annotations
 
 import math
+import os
 import struct
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -124,15 +125,42 @@ def decode_image(
     return out if _IMREAD_FLAG != cv2.IMREAD_COLOR else cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
 
 
-def frame_to_observation(frame: FrameMessage, max_pixels: int) -> Observation:
-    """Decode every image of a wire frame; names the camera in every error."""
-    images: dict[str, np.ndarray] = {}
-    for im in frame.images:
-        if im.camera in images:
-            raise InputError(f"camera {im.camera!r} appears twice in the frame")
-        images[im.camera] = decode_image(
-            im.data, im.encoding, max_pixels, im.height, im.width, f"camera {im.camera!r}"
-        )
+_DECODE_POOL: ThreadPoolExecutor | None = None
+_DECODE_POOL_LOCK = threading.Lock()
+
+
+def _decode_pool() -> ThreadPoolExecutor:
+    global _DECODE_POOL
+    with _DECODE_POOL_LOCK:
+        if _DECODE_POOL is None:
+            _DECODE_POOL = ThreadPoolExecutor(
+                max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="nr3d-decode"
+            )
+        return _DECODE_POOL
+
+
+def frame_to_observation(frame: FrameMessage, max_pixels: int, parallel: bool = True) -> Observation:
+    """Decode every image of a wire frame; names the camera in every error.
+
+    With several cameras, all but the first decode on a small shared pool while this thread decodes the
+    first: OpenCV releases the GIL, so two 224x224 JPEGs take the time of one when a second core is free.
+    """
+    names = [im.camera for im in frame.images]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(f"camera(s) {dup} appear more than once in the frame")
+
+    def one(im: EncodedImage) -> np.ndarray:
+        return decode_image(im.data, im.encoding, max_pixels, im.height, im.width, f"camera {im.camera!r}")
+
+    ims = frame.images
+    if parallel and len(ims) > 1:
+        futures = [_decode_pool().submit(one, im) for im in ims[1:]]
+        first = one(ims[0])
+        decoded = [first, *(f.result() for f in futures)]
+    else:
+        decoded = [one(im) for im in ims]
+    images = dict(zip(names, decoded, strict=True))
     return Observation(images, frame.state, frame.intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)
 
 

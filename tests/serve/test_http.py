@@ -106,13 +106,18 @@ def test_act_octet_stream_frame_json_and_binary_replies(
 ) -> None:
     ims = [encode_image(rgb(5 + i), c, "png") for i, c in enumerate(CAMS)]
     k = {c: np.array(K(), np.float32) for c in CAMS}
-    frame = FrameMessage("r", 9, now_ns(), ims, (np.linspace(-1, 1, 6) + 5).astype(np.float32), k)
-    body = encode_frame(frame)
-    h = {"Content-Type": "application/octet-stream"}
-    j = client.post("/v1/act", content=body, headers=h).json()
     want = expected(5, models["trunk"])
+
+    def body() -> bytes:  # stamped now: frames older than NR3D_MAX_FRAME_AGE_MS are refused as stale
+        return encode_frame(
+            FrameMessage("r", 9, now_ns(), ims, (np.linspace(-1, 1, 6) + 5).astype(np.float32), k)
+        )
+
+    h = {"Content-Type": "application/octet-stream"}
+    j = client.post("/v1/act", content=body(), headers=h).json()
     np.testing.assert_allclose(np.array(j["actions"]), want, rtol=1e-4, atol=1e-4)
-    r = client.post("/v1/act", content=body, headers=dict(h, Accept="application/octet-stream"))
+    r = client.post("/v1/act", content=body(), headers=dict(h, Accept="application/octet-stream"))
+    assert r.status_code == 200, r.text
     chunk, _ = decode_actions(r.content)
     assert chunk.seq == 9
     np.testing.assert_allclose(chunk.actions, want, rtol=1e-4, atol=1e-4)

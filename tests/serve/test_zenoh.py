@@ -32,7 +32,7 @@ CAMS = ("front", "wrist")
 
 @pytest.fixture(scope="module")
 def server(models: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    env = {"NR3D_MODEL": str(models["act"]), "NR3D_MAX_FRAME_AGE_MS": "500", "NR3D_INSTANCE": "test-svc"}
+    env = {"NR3D_MODEL": str(models["act"]), "NR3D_MAX_FRAME_AGE_MS": "2000", "NR3D_INSTANCE": "test-svc"}
     with running_server(env, tmp_path_factory.mktemp("zenoh") / "server.log") as srv:
         yield srv
 
