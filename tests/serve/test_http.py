@@ -349,3 +349,17 @@ def test_importing_and_starting_the_app_never_imports_torch(models: dict[str, Pa
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_remote_clients_stay_light() -> None:
+    # the robot side imports remote.py: no onnxruntime, no torch, and encoding a frame keeps it that way
+    code = (
+        "import sys, numpy as np\n"
+        "from nr3d_serve.remote import HttpPolicy, ZenohPolicy, observation_to_frame\n"
+        "from nr3d_serve.spec import Observation\n"
+        "observation_to_frame(Observation({'front': np.zeros((8, 8, 3), np.uint8)}, np.zeros(6)), 'r')\n"
+        "print(sorted(m for m in ('onnxruntime', 'torch', 'fastapi') if m in sys.modules))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
