@@ -233,6 +233,8 @@ def test_cameras_state_and_no_state() -> None:
         assert policy.pseudo_points(b["images"], b["intrinsics"]).shape == (2, 3, 3, H, W)
     with pytest.raises(InputError, match=r"\(B, 3, 32, 48, 3\)"):
         policy(b["images"][:, :2], b["intrinsics"][:, :2], None)
+    with pytest.raises(InputError, match="uint8"):
+        policy(b["images"].float() / 255, b["intrinsics"], None)
     with pytest.raises(DatasetError, match="actions"):
         policy.loss({**b, "actions": b["actions"][:, :3]})
 
@@ -254,6 +256,16 @@ def test_torch_policy_implements_the_policy_interface() -> None:
     np.testing.assert_array_equal(c1.actions, c2.actions)  # same seed after reset -> same noise
     with pytest.raises(InputError, match="front"):
         tp.infer(Observation(images={}, state=np.zeros(6)))
+    with pytest.raises(InputError, match="state must be 6"):
+        tp.infer(Observation(images=obs.images, state=np.zeros(5)))
+    explicit = TorchPolicy(build_policy(small_cfg("act")))  # explicit intrinsics, no fov_deg fallback
+    with pytest.raises(InputError, match="needs intrinsics"):
+        explicit.infer(obs)
+    k = {c: intrinsics_from_fov(60, 90, 50.0) for c in cfg.cameras}
+    assert explicit.infer(Observation(images=obs.images, state=obs.state, intrinsics=k)).actions.shape == (
+        8,
+        6,
+    )
 
 
 # ----------------------------------------------------------------------------------------- backbones

@@ -197,8 +197,10 @@ class Nr3dPolicy(nn.Module):
 
     def _rgb(self, images: torch.Tensor) -> torch.Tensor:
         n, (h, w) = len(self.cfg.cameras), self.cfg.image_size
-        if images.dim() != 5 or tuple(images.shape[1:]) != (n, h, w, 3):
-            raise InputError(f"images must be (B, {n}, {h}, {w}, 3) uint8, got {tuple(images.shape)}")
+        if images.dim() != 5 or tuple(images.shape[1:]) != (n, h, w, 3) or images.dtype != torch.uint8:
+            raise InputError(
+                f"images must be (B, {n}, {h}, {w}, 3) uint8, got {tuple(images.shape)} {images.dtype}"
+            )
         x = images.permute(0, 1, 4, 2, 3).flatten(0, 1).float() * (1.0 / 255.0)  # (B*N, 3, H, W)
         return (x - self.img_mean) / self.img_std
 

@@ -43,10 +43,10 @@ class TorchPolicy:
             )
         k = None if obs.intrinsics is None else obs.intrinsics.get(name)
         if k is None:
-            # implicit-mode models ignore intrinsics; explicit ones fall back to the configured field of view
-            k = intrinsics_from_fov(img.shape[0], img.shape[1], cfg.implicit_fov_deg)
             if self.spec.intrinsics_required and cfg.fov_deg is None:
                 raise InputError(f"camera {name!r}: this policy needs intrinsics and has no fov_deg fallback")
+            # implicit-mode models ignore intrinsics; explicit ones fall back to the configured field of view
+            k = intrinsics_from_fov(img.shape[0], img.shape[1], cfg.implicit_fov_deg)
         k = np.asarray(k, dtype=np.float32)
         if k.shape != (3, 3) or not np.isfinite(k).all():
             raise InputError(f"camera {name!r}: intrinsics must be a finite 3x3 matrix, got shape {k.shape}")
