@@ -5,7 +5,9 @@ adds a QuantizeLinear/DequantizeLinear pair and the fp32 <-> int8 traffic eats t
 says which operator types are quantised (Conv/MatMul/Gemm are where the FLOPs are) and which nodes stay fp32 (the
 depth net's output conv, whose disparity range is min-max normalised away and would amplify int8 error; the
 3-D branch's first conv on metric XYZ; attention softmax and normalisations are never quantised). ``bench/export_latency.py --int8-study`` times the
-recipes; the default below is the one that measured fastest with a small action error (docs/export.md).
+recipes; the default below is the one that measured fastest with a small action error (docs/export.md): QDQ
+(portable to every execution provider), Conv/MatMul/Gemm only, per-channel int8 weights, uint8 activations —
+int8 (s8s8) activations ran *slower* than fp32 on this CPU (AVX-512 VNNI, AMX), u8s8 1.5x faster.
 """
 
 from __future__ import annotations
@@ -44,12 +46,12 @@ SENSITIVE_PATTERNS: tuple[str, ...] = (r"/depth_net/out/", r"/backbone_3d/(conv1
 class Int8Recipe:
     """How to quantise: format, operator types, weight granularity and which nodes stay fp32."""
 
-    name: str = "qdq_cmg_pc_excl"
+    name: str = "qdq_cmg_pc_u8"
     quant_format: str = "qdq"  # "qdq" or "qoperator"
     op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
     per_channel: bool = True
     reduce_range: bool = False
-    activation: str = "s8"  # "s8" or "u8"
+    activation: str = "u8"  # "u8" (asymmetric uint8 activations: ORT's fast u8s8 kernels on x86) or "s8"
     exclude_first_conv: bool = False  # the first Conv of the graph (the RGB stem)
     exclude_patterns: tuple[str, ...] = SENSITIVE_PATTERNS  # node-name regexes kept fp32
     preprocess: bool = True  # quant_pre_process: shape inference + ORT's basic optimisation before quantising
