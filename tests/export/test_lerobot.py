@@ -25,7 +25,10 @@ def _record(root, *, video=True, lengths=(20, 17), size=(64, 64), seed=0):
     H, W = size
     k = {"front": intrinsics_from_fov(H, W, 60.0), "side": intrinsics_from_fov(H, W, 45.0)}
     written = {"front": [], "side": [], "state": [], "action": [], "task": []}
-    w = LeRobotWriter(root, 30, "koch", ["front", "side"], size, NAMES, NAMES, k, video=video)
+    kinds = ("continuous",) * 5 + ("binary",)
+    w = LeRobotWriter(
+        root, 30, "koch", ["front", "side"], size, NAMES, NAMES, k, video=video, action_kinds=kinds
+    )
     for e, n in enumerate(lengths):
         for t in range(n):
             imgs = {}
@@ -53,6 +56,7 @@ def test_round_trip(tmp_path, video):
     assert ds.cameras == ("front", "side")
     assert ds.image_sizes == {"front": (64, 64), "side": (64, 64)}
     assert ds.state_names == NAMES and ds.action_names == NAMES
+    assert ds.action_kinds == ("continuous",) * 5 + ("binary",)
     assert ds.fps == 30.0 and ds.num_frames == 37 and ds.num_episodes == 2
     assert [(e.from_index, e.to_index, e.length) for e in ds.episodes] == [(0, 20, 20), (20, 37, 17)]
     assert ds.episodes[1].tasks == ("place",)
@@ -140,10 +144,21 @@ def test_writer_is_atomic_and_validates(tmp_path):
     w.save_episode()
     w.finalize()
     ds = LeRobotDataset(root)
-    assert ds.num_frames == 1 and ds.intrinsics is None
+    assert ds.num_frames == 1 and ds.intrinsics is None and ds.action_kinds is None
     np.testing.assert_array_equal(ds.action, np.ones((1, 6), np.float32))
     with pytest.raises(DatasetError, match="already exists"):
         LeRobotWriter(root, 30, "koch", ["front"], (32, 32), NAMES, NAMES)
+    with pytest.raises(ConfigError, match=r"action_kinds \['continuous', 'angle'\]"):
+        LeRobotWriter(
+            tmp_path / "x",
+            30,
+            "k",
+            ["front"],
+            (32, 32),
+            ["a", "b"],
+            ["a", "b"],
+            action_kinds=["continuous", "angle"],
+        )
     with pytest.raises(ConfigError, match=r"intrinsics missing for cameras \['side'\]"):
         LeRobotWriter(
             tmp_path / "x", 30, "k", ["front", "side"], (32, 32), NAMES, NAMES, {"front": np.eye(3)}

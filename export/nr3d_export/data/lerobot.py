@@ -45,6 +45,8 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 DEPTH_PATH = "depth/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.npy"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 INTRINSICS_KEY = "nr3d.intrinsics"
+# in features["action"]["info"]: one of "continuous" | "quaternion" | "binary" per action dimension
+ACTION_KINDS_KEY = "nr3d.action_kinds"
 # Index columns every v3.0 data file carries besides the feature columns.
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -156,6 +158,7 @@ class LeRobotWriter:
         video: bool = True,
         codec: str = "mp4v",
         depth_cameras: Sequence[str] = (),
+        action_kinds: Sequence[str] | None = None,
         overwrite: bool = False,
     ) -> None:
         self.root = Path(root)
@@ -177,6 +180,15 @@ class LeRobotWriter:
         self.action_names = tuple(action_names)
         if not self.action_names:
             raise ConfigError("LeRobotWriter: at least one action name is required")
+        self.action_kinds = None if action_kinds is None else tuple(action_kinds)
+        if self.action_kinds is not None and (
+            len(self.action_kinds) != len(self.action_names)
+            or any(k not in ("continuous", "quaternion", "binary") for k in self.action_kinds)
+        ):
+            raise ConfigError(
+                f"LeRobotWriter: action_kinds {list(self.action_kinds)} must give one of continuous / quaternion /"
+                f" binary for each of the {len(self.action_names)} actions"
+            )
         self.intrinsics: dict[str, np.ndarray] | None = None
         if intrinsics is not None:
             missing = [c for c in self.cameras if c not in intrinsics]
@@ -456,6 +468,8 @@ class LeRobotWriter:
             "shape": [len(self.action_names)],
             "names": list(self.action_names),
         }
+        if self.action_kinds is not None:
+            feats[ACTION_KEY]["info"] = {ACTION_KINDS_KEY: list(self.action_kinds)}
         feats["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
         for k in ("frame_index", "episode_index", "index", "task_index"):
             feats[k] = {"dtype": "int64", "shape": [1], "names": None}
@@ -604,6 +618,16 @@ class LeRobotDataset:
                 raise DatasetError(f"feature {k!r}: {INTRINSICS_KEY} must be a finite 3x3 matrix, got {m!r}")
             out[c] = arr
         return out
+
+    @property
+    def action_kinds(self) -> tuple[str, ...] | None:
+        """Kinds of the action dimensions when the writer recorded them (nr3d extension), else None."""
+        kinds = (self.features[ACTION_KEY].get("info") or {}).get(ACTION_KINDS_KEY)
+        if kinds is None:
+            return None
+        if len(kinds) != len(self.action_names):
+            raise DatasetError(f"features['action'] {ACTION_KINDS_KEY} {kinds} has not one kind per action")
+        return tuple(str(k) for k in kinds)
 
     @property
     def depth_cameras(self) -> tuple[str, ...]:
