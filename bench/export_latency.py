@@ -28,31 +28,32 @@ from nr3d_export.onnx_graph import count_flops
 from nr3d_export.onnx_verify import make_session
 from nr3d_export.quantize import DEFAULT_RECIPE, SENSITIVE_PATTERNS, Int8Recipe, action_error, quantize
 
+_QDQ_S8 = {"quant_format": "qdq", "activation": "s8"}
 STUDY: tuple[Int8Recipe, ...] = (
     # the naive pass the issue warns about: every op, per-tensor, s8 activations, no exclusions, no pre-processing
     Int8Recipe(
         "qdq_all_ops_pertensor_s8",
         op_types=None,
         per_channel=False,
-        activation="s8",
         exclude_patterns=(),
         preprocess=False,
+        **_QDQ_S8,
     ),
-    Int8Recipe("qdq_cmg_pc_s8", activation="s8"),
-    Int8Recipe("qdq_cmg_pc_s8_noexcl", activation="s8", exclude_patterns=()),
-    Int8Recipe("qdq_cmg_pc_s8_excl_stem", activation="s8", exclude_first_conv=True),
+    Int8Recipe("qdq_cmg_pc_s8", **_QDQ_S8),
+    Int8Recipe("qdq_cmg_pc_s8_noexcl", exclude_patterns=(), **_QDQ_S8),
+    Int8Recipe("qdq_cmg_pc_s8_excl_stem", exclude_first_conv=True, **_QDQ_S8),
     Int8Recipe(
-        "qdq_cmg_pc_s8_no_depthnet", activation="s8", exclude_patterns=(r"/depth_net/", *SENSITIVE_PATTERNS)
+        "qdq_cmg_pc_s8_no_depthnet", exclude_patterns=(r"/depth_net/", *SENSITIVE_PATTERNS), **_QDQ_S8
     ),
-    Int8Recipe("qdq_conv_only_pc_s8", op_types=("Conv",), activation="s8"),
-    DEFAULT_RECIPE,  # qdq_cmg_pc_u8
-    Int8Recipe("qdq_cmg_pc_u8_noexcl", exclude_patterns=()),
-    Int8Recipe("qdq_cmg_pc_u8_reduce_range", reduce_range=True),
-    Int8Recipe("qdq_cmg_pertensor_u8", per_channel=False),
-    Int8Recipe("qdq_all_ops_pc_u8", op_types=None),
-    Int8Recipe("qdq_cmg_pc_u8_no_preprocess", preprocess=False),
-    Int8Recipe("qop_cmg_pc_u8", quant_format="qoperator"),
-    Int8Recipe("qop_all_ops_pc_u8", quant_format="qoperator", op_types=None),
+    Int8Recipe("qdq_conv_only_pc_s8", op_types=("Conv",), **_QDQ_S8),
+    Int8Recipe("qdq_cmg_pc_u8", quant_format="qdq"),
+    Int8Recipe("qdq_cmg_pc_u8_noexcl", quant_format="qdq", exclude_patterns=()),
+    Int8Recipe("qdq_cmg_pc_u8_reduce_range", quant_format="qdq", reduce_range=True),
+    Int8Recipe("qdq_cmg_pertensor_u8", quant_format="qdq", per_channel=False),
+    Int8Recipe("qdq_all_ops_pc_u8", quant_format="qdq", op_types=None),
+    Int8Recipe("qdq_cmg_pc_u8_no_preprocess", quant_format="qdq", preprocess=False),
+    DEFAULT_RECIPE,  # qop_cmg_pc_u8
+    Int8Recipe("qop_all_ops_pc_u8", op_types=None),
 )
 
 

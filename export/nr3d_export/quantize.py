@@ -5,9 +5,10 @@ adds a QuantizeLinear/DequantizeLinear pair and the fp32 <-> int8 traffic eats t
 says which operator types are quantised (Conv/MatMul/Gemm are where the FLOPs are) and which nodes stay fp32 (the
 depth net's output conv, whose disparity range is min-max normalised away and would amplify int8 error; the
 3-D branch's first conv on metric XYZ; attention softmax and normalisations are never quantised). ``bench/export_latency.py --int8-study`` times the
-recipes; the default below is the one that measured fastest with a small action error (docs/export.md): QDQ
-(portable to every execution provider), Conv/MatMul/Gemm only, per-channel int8 weights, uint8 activations —
-int8 (s8s8) activations ran *slower* than fp32 on this CPU (AVX-512 VNNI, AMX), u8s8 1.5x faster.
+recipes; the default below is the one that measured fastest with a small action error (docs/export.md):
+QOperator format (QLinearConv / QLinearMatMul, ~2x fp32 at resnet18_224; QDQ u8 was ~1.7x), Conv/MatMul/Gemm
+only, per-channel int8 weights, uint8 activations: int8 (s8s8) activations ran *slower* than fp32 on this CPU
+(AVX-512 VNNI, AMX). QDQ remains a recipe for GPU / TensorRT targets.
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ SENSITIVE_PATTERNS: tuple[str, ...] = (r"/depth_net/out/", r"/backbone_3d/(conv1
 class Int8Recipe:
     """How to quantise: format, operator types, weight granularity and which nodes stay fp32."""
 
-    name: str = "qdq_cmg_pc_u8"
-    quant_format: str = "qdq"  # "qdq" or "qoperator"
+    name: str = "qop_cmg_pc_u8"
+    quant_format: str = "qoperator"  # "qoperator" (QLinearConv/QLinearMatMul; fastest on CPU) or "qdq"
     op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
     per_channel: bool = True
     reduce_range: bool = False

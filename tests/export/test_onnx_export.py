@@ -214,7 +214,8 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
     spec8 = PolicySpec.from_json(s8.get_modelmeta().custom_metadata_map["nr3d.spec"])
     fig = spec8.extra["int8"]
     assert fig["speedup_vs_fp32"] > 0 and fig["action_error_max"] == extra["int8"]["action_error_max"]
-    assert any(n.op_type == "QuantizeLinear" for n in onnx.load(str(int8)).graph.node)
+    ops = {n.op_type for n in onnx.load(str(int8)).graph.node}
+    assert "QLinearConv" in ops and "QuantizeLinear" in ops  # the default recipe: QOperator, u8 activations
     # stated bound for the tiny model on real (in-distribution) frames: int8 actions stay within 10% of the
     # smallest action std (robot units) of fp32's (measured: about 4%)
     action_std = stats(6)["action"]["std"][:5].min().item()
