@@ -1,4 +1,4 @@
-"""``nr3d-sim``: the simulated Koch-style arm's command line (``record``; other subcommands register below).
+"""``nr3d-sim``: the simulated Koch-style arm's command line (``record``, ``eval``, ``demo``; registered below).
 
 nr3d-sim record --task stack_cube --episodes 50 --out data/stack [--seed 0] [--image-size 96x128]
                 [--fov 45] [--cameras front,top] [--depth] [--png] [--drive can|pd] [--overwrite]
@@ -79,6 +79,18 @@ def _eval_run(args: argparse.Namespace) -> int:
     return run_cli(args)
 
 
+def _demo_arguments(p: argparse.ArgumentParser) -> None:
+    from nr3d_clients.sim.demo import add_arguments
+
+    add_arguments(p)
+
+
+def _demo_run(args: argparse.Namespace) -> int:
+    from nr3d_clients.sim.demo import run_cli
+
+    return run_cli(args)
+
+
 # Subcommand registry: name -> (help, add_arguments(parser), run(args) -> exit code).
 COMMANDS: dict[
     str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -92,6 +104,11 @@ COMMANDS: dict[
         "closed-loop episodes of a served policy (Zenoh or HTTP) at unseen positions, in real time",
         _eval_arguments,
         _eval_run,
+    ),
+    "demo": (
+        "quickstart: start the service with its default policy and let it drive the simulated arm over Zenoh",
+        _demo_arguments,
+        _demo_run,
     ),
 }
 

@@ -1,0 +1,682 @@
+"""The paper's claim measured in simulation: NoReal3D (2D backbone + pseudo-3D branch, addition fusion) against
+the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed loop at unseen positions.
+
+    python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 50 + 50 eps
+    python experiments/paper_claim.py --tasks touch_cube,stack_cube,place_in_bin --int8 --ablations
+    python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from runs/
+
+Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
+
+  record    nr3d-sim record: 50 scripted-expert demonstrations per task (train split seeds), both cameras, RGB
+            as lossless PNG plus ground-truth depth                    -> ROOT/data/<task>/
+  train     nr3d-train per task and variant; the fused variants first pretrain the depth net on the
+            simulator's RGB-D renders (--depth-pretrain-steps, the scale-shift-invariant disparity loss), then
+            train end to end                                          -> ROOT/ckpt/<task>/<variant>.pt
+  export    nr3d-export (verified parity vs torch, optionally --int8)  -> ROOT/onnx/<task>/<variant>[.int8].onnx
+  eval      closed loop in lockstep (sim time, not the wall clock) with an in-process onnxruntime policy at the
+            eval-split seeds (positions never demonstrated)             -> ROOT/eval/<task>/<variant>[.int8].json
+  service   a few episodes of one model through the real service (``nr3d-sim demo --model``: uvicorn + Zenoh,
+            real time), to show the lockstep figures agree             -> ROOT/eval/<task>/<variant>.service.json
+  report    docs/results.md and docs/img/results.png from whatever exists under ROOT
+
+Every command and the wall time of every stage are appended to ROOT/stages.json (the report lists them). The
+lockstep evaluator runs the same Bridge -> python-can virtual bus -> SimMotorBank -> physics path as
+``nr3d-sim record`` and merges overlapping chunks like the executor's default (``weighted``: 0.3 old + 0.7 new,
+next chunk requested when half of the current one is left), with zero inference latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TASKS = ("touch_cube", "stack_cube", "place_in_bin")
+IMAGE_SIZE = "96x128"  # the tiny preset's input size: recorded at it, so no resize anywhere
+CAMERAS = "front,top"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One policy of the study: config overrides on the ``tiny`` preset; ``depth_pretrain`` for 3D variants."""
+
+    name: str
+    label: str
+    sets: dict[str, Any] = field(default_factory=dict)
+    depth_pretrain: bool = True
+
+
+# The comparison of the paper (fused vs 2D-only) and the ablations of its Sec. 4 (fusion strategy, explicit vs
+# implicit intrinsics) plus the project's depth-range choice (docs/model.md).
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("fused", "NoReal3D (add)", {"fusion": "add"}),
+        Variant("2d", "2D only", {"fusion": "none"}, depth_pretrain=False),
+        Variant("concat", "fusion concat", {"fusion": "concat"}),
+        Variant("cross_attn", "fusion cross-attn", {"fusion": "cross_attn"}),
+        Variant("self_attn", "fusion self-attn", {"fusion": "self_attn"}),
+        Variant("implicit", "implicit intrinsics", {"fusion": "add", "intrinsics": "implicit"}),
+        Variant("paper_range", "depth range (0, 1)", {"fusion": "add", "depth_range": [0.0, 1.0]}),
+    )
+}
+STAGES = ("record", "train", "export", "eval", "service")
+ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range")
+
+
+# Channel widths halved from the tiny preset (CNN 32-64-128-128 -> 16-32-64-64, depth U-Net 16-32-64 -> 8-16-32):
+# measured on the shared 2-core machine, one tiny fused step (batch 16, two 96x128 cameras) took 3.5-6 s, the
+# halved one 1.2-1.8 s. Both variants use the same widths; only ``fusion`` differs.
+POLICY_SETS: dict[str, Any] = {"cnn_channels": [16, 32, 64, 64], "depth_channels": [8, 16, 32]}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """The training recipe shared by every variant (the comparison changes nothing else)."""
+
+    config: str = "tiny"
+    steps: int = 800
+    batch_size: int = 16
+    seed: int = 0
+    depth_pretrain_steps: int = 200
+    demos: int = 50
+    eval_episodes: int = 100
+    service_episodes: int = 3
+
+
+# --------------------------------------------------------------------------------------------------------------
+# bookkeeping
+
+
+class Log:
+    """ROOT/stages/<stage>__<task>__<variant>.json: one file per stage run (command, wall seconds, when).
+
+    One file per entry so that several copies of this script (e.g. one per variant) can run at once."""
+
+    def __init__(self, root: Path) -> None:
+        self.dir = root / "stages"
+
+    @property
+    def entries(self) -> list[dict[str, Any]]:
+        rows = [json.loads(p.read_text()) for p in self.dir.glob("*.json")] if self.dir.is_dir() else []
+        return sorted(rows, key=lambda e: e["finished_utc"])
+
+    def find(self, stage: str, task: str, variant: str) -> dict[str, Any] | None:
+        p = self.dir / f"{stage}__{task}__{variant}.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+    def add(self, stage: str, task: str, variant: str, cmd: str, wall_s: float, **extra: Any) -> None:
+        entry = {
+            "stage": stage,
+            "task": task,
+            "variant": variant,
+            "command": cmd,
+            "wall_s": round(wall_s, 1),
+            "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            **extra,
+        }
+        write_json(self.dir / f"{stage}__{task}__{variant}.json", entry)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def run_command(cmd: list[str], log_file: Path) -> float:
+    """Run a CLI stage, its output into ``log_file``; returns wall seconds; raises on a non-zero exit."""
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    print(f"$ {shlex.join(cmd)}", flush=True)
+    t0 = time.perf_counter()
+    with open(log_file, "w") as f:
+        rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        tail = log_file.read_text(errors="replace")[-3000:]
+        raise RuntimeError(f"{shlex.join(cmd)} exited with {rc} after {wall:.0f} s:\n{tail}")
+    return wall
+
+
+def rel(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(REPO))
+    except ValueError:
+        return str(p)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# stages
+
+
+def record_stage(root: Path, task: str, recipe: Recipe, log: Log) -> Path:
+    out = root / "data" / task
+    if (out / "meta" / "info.json").is_file():
+        return out
+    cmd = [
+        "nr3d-sim", "record", "--task", task, "--episodes", str(recipe.demos), "--out", rel(out),
+        "--seed", str(recipe.seed), "--image-size", IMAGE_SIZE, "--cameras", CAMERAS, "--depth", "--png",
+        "--quiet",
+    ]  # fmt: skip
+    wall = run_command(cmd, root / "logs" / f"record_{task}.log")
+    log.add("record", task, "-", shlex.join(cmd), wall)
+    return out
+
+
+def model_id(task: str, variant: str) -> str:
+    return f"nr3d-tiny-{task}-{variant}"
+
+
+def variant_config(task: str, v: Variant, recipe: Recipe) -> dict[str, Any]:
+    """The variant's complete config as a ``nr3d-train --config FILE.json`` (``base`` preset + overrides)."""
+    pretrain = v.depth_pretrain and v.sets.get("fusion", "add") != "none"
+    return {
+        "base": recipe.config,
+        "name": f"{recipe.config}-{task}-{v.name}",
+        "policy": {**POLICY_SETS, **v.sets, "model_id": model_id(task, v.name)},
+        "train": {
+            "steps": recipe.steps,
+            "batch_size": recipe.batch_size,
+            "seed": recipe.seed,
+            "depth_pretrain_steps": recipe.depth_pretrain_steps if pretrain else 0,
+        },
+    }
+
+
+def train_command(root: Path, task: str, v: Variant, recipe: Recipe) -> tuple[list[str], Path, Path]:
+    ckpt = root / "ckpt" / task / f"{v.name}.pt"
+    cfg_file = root / "configs" / f"{task}_{v.name}.json"
+    cmd = ["nr3d-train", rel(root / "data" / task), "--config", rel(cfg_file), "--out", rel(ckpt)]
+    cmd += ["--device", "cpu", "--quiet"]
+    return cmd, ckpt, cfg_file
+
+
+def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> Path:
+    cmd, ckpt, cfg_file = train_command(root, task, v, recipe)
+    if ckpt.is_file():
+        return ckpt
+    write_json(cfg_file, variant_config(task, v, recipe))
+    wall = run_command(cmd, root / "logs" / f"train_{task}_{v.name}.log")
+    log.add("train", task, v.name, shlex.join(cmd), wall, config=variant_config(task, v, recipe))
+    return ckpt
+
+
+def export_stage(root: Path, task: str, v: Variant, int8: bool, log: Log) -> Path:
+    ckpt = root / "ckpt" / task / f"{v.name}.pt"
+    onnx = root / "onnx" / task / f"{v.name}.onnx"
+    want = [onnx] + ([onnx.with_suffix(".int8.onnx")] if int8 else [])
+    if all(p.is_file() for p in want):
+        return onnx
+    data = rel(root / "data" / task)
+    cmd = ["nr3d-export", rel(ckpt), "-o", rel(onnx), "--data", data]
+    if int8:
+        cmd += ["--int8", "--calib", data]
+    onnx.parent.mkdir(parents=True, exist_ok=True)
+    wall = run_command(cmd, root / "logs" / f"export_{task}_{v.name}.log")
+    log.add("export" + ("+int8" if int8 else ""), task, v.name, shlex.join(cmd), wall)
+    return onnx
+
+
+def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) -> dict[str, Any]:
+    """One closed-loop episode in sim time; returns success, ticks, why it stopped.
+
+    Per 30 Hz tick: when at most half a chunk of planned actions is left, render the cameras, read the joints
+    the motors reported over CAN and ask the policy; chunk step i is for tick t + i (the frame's own tick is
+    step 0, the ONNX contract); overlapping predictions blend 0.3 old + 0.7 new (the executor's ``weighted``).
+    Then one bridge cycle and 1/30 s of physics; the episode ends at success or the task's time limit.
+    """
+    from nr3d_serve.errors import MotorError
+    from nr3d_serve.spec import Observation
+
+    spec = policy.spec
+    chunk, dt = spec.chunk_size, 1.0 / 30.0
+    cams = spec.camera_names
+    sim.reset(task.name, seed)
+    drive.begin()
+    policy.reset()
+    plan: dict[int, np.ndarray] = {}
+    requests = 0
+    max_ticks = task.max_ticks(30)
+    try:
+        for t in range(max_ticks):
+            if sum(1 for k in plan if k >= t) <= 0.5 * chunk:
+                obs = Observation(
+                    images={c: sim.render(c) for c in cams},
+                    state=drive.measured().astype(np.float32),
+                    intrinsics={c: sim.intrinsics(c) for c in cams},
+                    seq=requests,
+                )
+                actions = policy.infer(obs).actions  # (chunk, A) robot units
+                requests += 1
+                for i, a in enumerate(actions):
+                    k = t + i
+                    plan[k] = a if k not in plan else 0.3 * plan[k] + 0.7 * a
+            drive.command(np.asarray(plan.pop(t), dtype=np.float64))
+            for k in [k for k in plan if k < t]:
+                del plan[k]
+            sim.step(dt)
+            if task.success(sim):
+                return {"seed": seed, "success": True, "ticks": t + 1, "requests": requests}
+    except MotorError as e:  # the bridge stopped the arm (a limit tripped): a failed episode, with its reason
+        return {"seed": seed, "success": False, "ticks": t + 1, "requests": requests, "fault": str(e)}
+    return {"seed": seed, "success": False, "ticks": max_ticks, "requests": requests}
+
+
+def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> dict[str, Any]:
+    """``episodes`` lockstep episodes of the ONNX policy ``model`` at the eval-split seeds of ``task_name``."""
+    from nr3d_clients.sim.env import KochSim
+    from nr3d_clients.sim.recorder import CanDrive
+    from nr3d_clients.sim.tasks import episode_seed, get_task
+
+    from nr3d_serve.runtime import OnnxPolicy
+
+    policy = OnnxPolicy(model, threads=1)
+    task = get_task(task_name)
+    cam = policy.spec.cameras[0]
+    sim = KochSim(task_name, image_size=(cam.height, cam.width), seed=episode_seed("eval", 0, seed))
+    drive = CanDrive(sim)
+    t0 = time.perf_counter()
+    rows = []
+    try:
+        for ep in range(episodes):
+            r = lockstep_episode(sim, drive, policy, task, episode_seed("eval", ep, seed))
+            rows.append(r)
+            print(
+                f"  {task_name} {model.name} episode {ep + 1}/{episodes} seed {r['seed']}: "
+                f"{'success' if r['success'] else 'failure'} ticks={r['ticks']}",
+                flush=True,
+            )
+    finally:
+        drive.close()
+        sim.close()
+        policy.close()
+    n_ok = sum(r["success"] for r in rows)
+    return {
+        "task": task_name,
+        "model": rel(model),
+        "model_id": policy.spec.model_id,
+        "mode": "lockstep, in-process onnxruntime (1 thread)",
+        "episodes": episodes,
+        "successes": n_ok,
+        "success_rate": n_ok / episodes,
+        "seed": seed,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "rows": rows,
+    }
+
+
+def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, int8: bool, log: Log) -> dict[str, Any]:
+    suffix = ".int8" if int8 else ""
+    out = root / "eval" / task / f"{v.name}{suffix}.json"
+    if out.is_file():
+        old = json.loads(out.read_text())
+        if old["episodes"] >= recipe.eval_episodes:
+            return old
+    model = root / "onnx" / task / f"{v.name}{suffix}.onnx"
+    res = lockstep_eval(model, task, recipe.eval_episodes)
+    write_json(out, res)
+    cmd = (
+        f"python experiments/paper_claim.py --tasks {task} --variants {v.name}{' --int8' if int8 else ''}"
+        f" --eval-episodes {recipe.eval_episodes}  # stage eval (lockstep_eval)"
+    )
+    log.add("eval" + suffix, task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
+    print(f"{task} {v.name}{suffix}: {res['successes']}/{res['episodes']} in {res['wall_s']} s", flush=True)
+    return res
+
+
+def service_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> dict[str, Any] | None:
+    out = root / "eval" / task / f"{v.name}.service.json"
+    if out.is_file():
+        return json.loads(out.read_text())
+    model = root / "onnx" / task / f"{v.name}.onnx"
+    cmd = [
+        "nr3d-sim", "demo", "--model", rel(model), "--task", task,
+        "--episodes", str(recipe.service_episodes),
+    ]  # fmt: skip
+    logf = root / "logs" / f"service_{task}_{v.name}.log"
+    wall = run_command(cmd, logf)
+    lines = [ln for ln in logf.read_text().splitlines() if ln.startswith("{")]
+    res = json.loads(lines[-1])
+    res["wall_s"] = round(wall, 1)
+    write_json(out, res)
+    log.add("service", task, v.name, shlex.join(cmd), wall, success_rate=res["success_rate"])
+    return res
+
+
+def ship_stage(root: Path, task: str, variant: str, dest: Path, recipe: Recipe, log: Log) -> Path:
+    """Copy a trained fused model to the service's bundled default, with its training recipe and measured
+    success rate added to ``nr3d.spec`` ``extra["training"]`` (weights untouched)."""
+    import onnx
+
+    src = root / "onnx" / task / f"{variant}.onnx"
+    res = json.loads((root / "eval" / task / f"{variant}.json").read_text())
+    v = VARIANTS[variant]
+    rec = Log(root).find("record", task, "-")
+    tr = Log(root).find("train", task, variant)
+    t0 = time.perf_counter()
+    m = onnx.load(str(src))
+    props = {p.key: p for p in m.metadata_props}
+    spec = json.loads(props["nr3d.spec"].value)
+    spec["extra"]["training"] = {
+        "task": task,
+        "variant": variant,
+        "label": v.label,
+        "demonstrations": recipe.demos,
+        "dataset": f"nr3d-sim record (scripted expert, train-split seeds {recipe.seed}..), {IMAGE_SIZE}, {CAMERAS}",
+        "record_command": rec["command"] if rec else None,
+        "train_command": tr["command"] if tr else None,
+        "config": variant_config(task, v, recipe),
+        "train_wall_s": tr["wall_s"] if tr else None,
+        "eval": {k: res[k] for k in ("mode", "episodes", "successes", "success_rate", "seed")},
+        "results": "docs/results.md",
+    }
+    props["nr3d.spec"].value = json.dumps(spec)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    onnx.save(m, str(tmp))
+    os.replace(tmp, dest)
+    size = dest.stat().st_size
+    log.add(
+        "ship",
+        task,
+        variant,
+        f"python experiments/paper_claim.py --ship {task}:{variant}",
+        time.perf_counter() - t0,
+        bytes=size,
+    )
+    print(f"shipped {rel(src)} -> {rel(dest)} ({size / 1e6:.2f} MB, success {res['success_rate']:.2f})")
+    return dest
+
+
+# --------------------------------------------------------------------------------------------------------------
+# report
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k/n."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, no GPU, Linux {platform.release()}, Python {platform.python_version()}"
+
+
+def load_results(root: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    out = {}
+    for p in sorted((root / "eval").glob("*/*.json")):
+        out[(p.parent.name, p.stem)] = json.loads(p.read_text())  # stem: "fused", "fused.int8", ...
+    return out
+
+
+def fmt(res: dict[str, Any] | None) -> str:
+    if res is None:
+        return "not run"
+    lo, hi = wilson(res["successes"], res["episodes"])
+    return f"**{res['success_rate']:.2f}** ({res['successes']}/{res['episodes']}; {lo:.2f}–{hi:.2f})"
+
+
+def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in TASKS if any(k[0] == t for k in results)]
+    series = [(k, lab) for k, lab in (("fused", "NoReal3D (add), fp32"), ("2d", "2D only, fp32"),
+              ("fused.int8", "NoReal3D (add), int8")) if any((t, k) in results for t in tasks)]  # fmt: skip
+    abl = [a for a in ABLATIONS if any((t, a) in results for t in tasks)]
+    series += [(a, VARIANTS[a].label) for a in abl]
+    fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
+    width = 0.8 / max(1, len(series))
+    for j, (key, label) in enumerate(series):
+        xs, ys, errs = [], [], [[], []]
+        for i, t in enumerate(tasks):
+            r = results.get((t, key))
+            if r is None:
+                continue
+            lo, hi = wilson(r["successes"], r["episodes"])
+            xs.append(i + (j - (len(series) - 1) / 2) * width)
+            ys.append(r["success_rate"])
+            errs[0].append(r["success_rate"] - lo)
+            errs[1].append(hi - r["success_rate"])
+        ax.bar(xs, ys, width * 0.95, yerr=errs, capsize=3, label=label)
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (eval split)")
+    n = max(r["episodes"] for r in results.values())
+    ax.set_title(f"Closed-loop success, {n} unseen positions per bar (95% Wilson CI)", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_name(f".{png.stem}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") -> None:
+    results = load_results(root)
+    log = Log(root)
+    if results:
+        plot(root, results, png)
+    lines = [
+        "# Results: the paper's claim in simulation",
+        "",
+        "NoReal3D (2D backbone + pseudo-3D branch from predicted relative depth, addition fusion) against the",
+        "2D-only baseline (`fusion=none`: no depth net, no 3D branch), trained with the same config, data, steps",
+        "and seed, evaluated in closed loop on the simulated Koch arm at object positions never demonstrated",
+        "(the sim's eval split). Generated by `experiments/paper_claim.py` from `runs/paper_claim/`.",
+        "",
+        "## Success rates",
+        "",
+        "Lockstep closed loop (sim time), in-process onnxruntime, eval-split seeds 1 000 000 + i. Each cell:",
+        "rate (successes/episodes; 95 % Wilson interval).",
+        "",
+        "| task | NoReal3D fp32 | 2D only fp32 | NoReal3D int8 | fused − 2D |",
+        "|---|---|---|---|---|",
+    ]
+    tasks = [t for t in TASKS if any(k[0] == t for k in results)]
+    for t in tasks:
+        f, b, q = results.get((t, "fused")), results.get((t, "2d")), results.get((t, "fused.int8"))
+        diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
+        lines.append(f"| {t} | {fmt(f)} | {fmt(b)} | {fmt(q)} | {diff} |")
+    complete = [t for t in tasks if (t, "fused") in results and (t, "2d") in results]
+    if complete:
+        mf = np.mean([results[(t, "fused")]["success_rate"] for t in complete])
+        mb = np.mean([results[(t, "2d")]["success_rate"] for t in complete])
+        q8 = [results[(t, "fused.int8")]["success_rate"] for t in complete if (t, "fused.int8") in results]
+        mq = f"{np.mean(q8):.2f} ({len(q8)} tasks)" if q8 else "–"
+        lines.append(
+            f"| **mean** ({len(complete)} of {len(TASKS)} tasks) | **{mf:.2f}** | **{mb:.2f}** | {mq} |"
+            f" **{mf - mb:+.2f}** |"
+        )
+    lines += ["", "Targets of the issue: fused ≥ 2D-only + 0.15 (mean), touch_cube fused ≥ 0.9.", ""]
+    abl_rows = [(t, a) for t in tasks for a in ABLATIONS if (t, a) in results]
+    if abl_rows:
+        lines += ["## Ablations", "", "| task | variant | overrides | success |", "|---|---|---|---|"]
+        for t in tasks:
+            if (t, "fused") in results:
+                lines.append(f"| {t} | fused (reference) | fusion=add | {fmt(results[(t, 'fused')])} |")
+            for a in ABLATIONS:
+                if (t, a) in results:
+                    sets = ", ".join(f"{k}={json.dumps(v)}" for k, v in VARIANTS[a].sets.items())
+                    lines.append(f"| {t} | {VARIANTS[a].label} | {sets} | {fmt(results[(t, a)])} |")
+        lines.append("")
+    svc = [(k, r) for k, r in results.items() if k[1].endswith(".service")]
+    if svc:
+        lines += [
+            "## Through the real service",
+            "",
+            "`nr3d-sim demo --model ...`: uvicorn subprocess, Zenoh on loopback, the arm in real time",
+            "(`RealtimeRunner`) with the asynchronous chunk executor, the same eval-split seeds as the first",
+            "lockstep episodes.",
+            "",
+            "| task | model | service (real time) | lockstep, same seeds |",
+            "|---|---|---|---|",
+        ]
+        for (t, k), r in svc:
+            base = results.get((t, k.removesuffix(".service")))
+            same = "–"
+            if base is not None:
+                rows = base["rows"][: r["episodes"]]
+                same = f"{sum(x['success'] for x in rows)}/{len(rows)}"
+            lines.append(
+                f"| {t} | {k.removesuffix('.service')} | {r['successes']}/{r['episodes']} | {same} |"
+            )
+        lines.append("")
+    if results:
+        lines += [f"![success rates](img/{png.name})", ""]
+    lines += [
+        "## Recipe",
+        "",
+        f"- Config `{recipe.config}` with the channel widths halved for the 2-core CPU ("
+        f"`{json.dumps(POLICY_SETS)}`:",
+        "  CNN encoders 16-32-64-64, depth U-Net 8-16-32), ACT head d=128, chunk 20, 96×128, cameras front + top;",
+        f"  {recipe.steps} steps, batch {recipe.batch_size}, seed {recipe.seed}, AdamW lr 3e-4, warm-up 100 then "
+        "cosine, grad clip 10;",
+        "  10 % of the demonstration episodes held out for the validation loss. Every variant: the same config",
+        "  except the overrides named, the same data, steps and seed. The configs are in `runs/paper_claim/configs/`.",
+        f"- Data: {recipe.demos} successful scripted-expert demonstrations per task (train-split seeds), "
+        "recorded through",
+        "  the Bridge → CAN → simulated motors, RGB stored losslessly (PNG) with ground-truth depth.",
+        f"- Fused variants: {recipe.depth_pretrain_steps} steps of depth-net pretraining on the RGB-D renders "
+        "(scale-shift-",
+        "  invariant disparity loss), then end to end. The 2D-only baseline has no depth net to pretrain.",
+        f"- Evaluation: {recipe.eval_episodes} episodes per policy at eval-split seeds 1 000 000 + i (unseen "
+        "positions),",
+        "  the task's time limit (touch 8 s, stack/place 16 s), success as defined in docs/sim.md.",
+        "",
+        "## Machine and time",
+        "",
+        f"{machine()}; shared with about seven other engineers' jobs while it ran (load average 5–10), so",
+        "the wall times below are upper bounds of what the stages cost on an idle machine; trainings of",
+        "different variants ran concurrently, one torch thread each.",
+        "",
+        "| stage | task | variant | wall s | finished (UTC) |",
+        "|---|---|---|---|---|",
+    ]
+    for e in log.entries:
+        lines.append(f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |")
+    lines += [
+        "",
+        "## Commands",
+        "",
+        "Every number above, reproduced stage by stage (each skips when its output exists):",
+        "",
+    ]
+    lines += ["```"] + [e["command"] for e in log.entries] + ["```", ""]
+    if notes:
+        lines += [notes.rstrip(), ""]
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    tmp = doc.with_name(f".{doc.name}.tmp-{os.getpid()}")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, doc)
+    print(f"wrote {rel(doc)} and {rel(png)}", flush=True)
+
+
+# --------------------------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--root", type=Path, default=REPO / "runs" / "paper_claim", help="where runs are written")
+    p.add_argument("--tasks", default="touch_cube", help=f"comma-separated, from {list(TASKS)}")
+    p.add_argument("--variants", default="fused,2d", help=f"comma-separated, from {list(VARIANTS)}")
+    p.add_argument("--ablations", action="store_true", help="also the ablation variants")
+    p.add_argument("--int8", action="store_true", help="also export and evaluate int8 of the fused model")
+    p.add_argument("--steps", type=int, default=Recipe.steps)
+    p.add_argument("--batch-size", type=int, default=Recipe.batch_size)
+    p.add_argument("--depth-pretrain-steps", type=int, default=Recipe.depth_pretrain_steps)
+    p.add_argument("--eval-episodes", type=int, default=Recipe.eval_episodes)
+    p.add_argument("--service-episodes", type=int, default=Recipe.service_episodes, help="0: skip")
+    p.add_argument("--ship", metavar="TASK:VARIANT", default=None, help="copy that model to --default-model")
+    p.add_argument("--default-model", type=Path, default=REPO / "nr3d_serve" / "models" / "default.onnx")
+    p.add_argument(
+        "--stages", default=",".join(STAGES), help=f"comma-separated subset of {list(STAGES)} to run"
+    )
+    p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
+    p.add_argument("--doc", type=Path, default=REPO / "docs" / "results.md")
+    p.add_argument("--png", type=Path, default=REPO / "docs" / "img" / "results.png")
+    p.add_argument("--notes", type=Path, default=None, help="markdown appended to the report")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    recipe = Recipe(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        depth_pretrain_steps=args.depth_pretrain_steps,
+        eval_episodes=args.eval_episodes,
+        service_episodes=args.service_episodes,
+    )
+    root = args.root
+    root.mkdir(parents=True, exist_ok=True)
+    notes = args.notes.read_text() if args.notes else ""
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if args.ablations:
+        variants += [a for a in ABLATIONS if a not in variants]
+    bad = [t for t in tasks if t not in TASKS] + [v for v in variants if v not in VARIANTS]
+    if bad:
+        print(f"paper_claim: unknown task/variant {bad}; tasks {list(TASKS)}, variants {list(VARIANTS)}")
+        return 2
+    log = Log(root)
+    stages = {x.strip() for x in args.stages.split(",") if x.strip()}
+    if not stages <= set(STAGES):
+        print(f"paper_claim: unknown stages {sorted(stages - set(STAGES))}; expected {list(STAGES)}")
+        return 2
+    if not args.report_only:
+        for task in tasks:
+            if "record" in stages:
+                record_stage(root, task, recipe, log)
+            for name in variants if stages - {"record"} else []:
+                v = VARIANTS[name]
+                q = args.int8 and name == "fused"
+                if "train" in stages:
+                    train_stage(root, task, v, recipe, log)
+                if "export" in stages:
+                    export_stage(root, task, v, q, log)
+                if "eval" in stages:
+                    eval_stage(root, task, v, recipe, False, log)
+                    if q:
+                        eval_stage(root, task, v, recipe, True, log)
+                if "service" in stages and name == "fused" and recipe.service_episodes > 0:
+                    service_stage(root, task, v, recipe, log)
+                report(root, recipe, args.doc, args.png, notes)
+    if args.ship:
+        task, _, variant = args.ship.partition(":")
+        ship_stage(root, task, variant or "fused", args.default_model, recipe, log)
+    report(root, recipe, args.doc, args.png, notes)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
