@@ -407,6 +407,8 @@ def export_policy(
     files.append((out_path, fp32_bytes))
     if int8_bytes is not None:
         int8_model = onnx.load_from_string(int8_bytes)
+        if opts.verify:
+            check_model(int8_model)
         set_metadata(
             int8_model, dataclasses.replace(fp32_spec, extra={**fp32_spec.extra, "quantized": "int8"})
         )
