@@ -284,6 +284,10 @@ def train(
             )
         cameras_fixed = True
         say(f"resuming from {str(src)!r} at step {loaded.step}")
+    elif cfg is None:
+        raise ConfigError("train: a config is required unless resuming")
+    elif overrides:
+        cfg = apply_overrides(cfg, **overrides)
     cfg = fit_config_to_dataset(
         cfg, ds, cameras_fixed=cameras_fixed, fov_deg=fov_deg, intrinsics_mode=intrinsics_mode
     )
@@ -449,7 +453,7 @@ def train(
                     else "no checkpoint was written yet"
                 )
                 raise TrainingDiverged(
-                    f"loss became {float(loss)} at step {step} (terms {terms}); {where}. Lower --lr or check the data"
+                    f"loss became {float(loss.detach())} at step {step} (terms {terms}); {where}. Lower --lr or check the data"
                 )
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -512,8 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("dataset", help="LeRobot v3.0 dataset directory")
     ap.add_argument(
         "--config",
-        default="tiny",
-        help="preset name (tiny, tiny_diffusion, resnet18_224, paper) or JSON file",
+        help="preset name (tiny, tiny_diffusion, resnet18_224, paper) or JSON file; default tiny"
+        " (with --resume: the checkpoint's config)",
     )
     ap.add_argument("--out", required=True, help="checkpoint path to write (the loss plot goes beside it)")
     ap.add_argument("--steps", type=int, help="total optimisation steps (with --resume: the new total)")

@@ -1,0 +1,271 @@
+"""nr3d-train end to end on tiny synthetic datasets: learning, checkpoints, plots, resume, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from nr3d_export.checkpoint import load_checkpoint
+from nr3d_export.config import get_config
+from nr3d_export.data.lerobot import LeRobotDataset
+from nr3d_export.data.synthetic import write_synthetic_dataset
+from nr3d_export.data.torch_dataset import BCDataset
+from nr3d_export.train import main, train
+
+# one thread: on a shared two-core box a second OpenMP thread mostly spins waiting for the first
+torch.set_num_threads(1)
+
+# A model small enough to learn in seconds on two shared cores: every stage of the pipeline is still there.
+SMALL = {
+    "image_size": [32, 32],
+    "cnn_channels": [8, 16, 32],
+    "depth_channels": [4, 8],
+    "hidden_dim": 32,
+    "ff_dim": 64,
+    "n_heads": 2,
+    "enc_layers": 1,
+    "vae_enc_layers": 1,
+    "latent_dim": 8,
+    "chunk_size": 5,
+    "warmup_steps": 10,
+    "log_every": 10,
+}
+SET_ARGS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("data") / "ds", episodes=3, frames=20, image_size=(32, 32)
+    )
+
+
+def test_batches_have_the_loss_format_and_pad_past_the_episode_end(dataset):
+    ds = LeRobotDataset(dataset)
+    cfg = get_config("tiny", image_size=(48, 40), chunk_size=5).policy
+    data = BCDataset(ds, cfg, ds.intrinsics, episodes=[1])
+    assert len(data) == 20
+    b = data.batch(torch.tensor([0, 17, 19]))
+    assert b["images"].shape == (3, 2, 48, 40, 3) and b["images"].dtype == torch.uint8
+    assert b["state"].shape == (3, 6) and b["actions"].shape == (3, 5, 6)
+    ep = ds.episodes[1]
+    np.testing.assert_allclose(b["actions"][0].numpy(), ds.action[ep.from_index : ep.from_index + 5])
+    # frame 17 of 20: actions 17, 18, 19, then the last action repeated and flagged as padding
+    assert b["action_is_pad"][1].tolist() == [False, False, False, True, True]
+    last = ds.action[ep.to_index - 1]
+    np.testing.assert_allclose(b["actions"][1, 3:].numpy(), np.stack([last, last]))
+    assert b["action_is_pad"][2].tolist() == [False, True, True, True, True]
+    # intrinsics follow the resize 32x32 -> 48x40: fx, cx scale with width, fy, cy with height
+    k0 = ds.intrinsics["front"]
+    k = b["intrinsics"][0, 0].numpy()
+    np.testing.assert_allclose(
+        k[[0, 0, 1, 1], [0, 2, 1, 2]],
+        k0[[0, 0, 1, 1], [0, 2, 1, 2]] * [40 / 32, 40 / 32, 1.5, 1.5],
+        rtol=1e-6,
+    )
+
+    aug = BCDataset(ds, cfg, ds.intrinsics, episodes=[1], augment=True, crop_scale=0.75, seed=1)
+    a = aug.batch(torch.tensor([0]))
+    assert a["images"].shape == (1, 2, 48, 40, 3)
+    # a crop of 0.75 of each side zooms in: focal lengths grow by 1/0.75 on top of the resize
+    np.testing.assert_allclose(a["intrinsics"][0, 0, 0, 0].item(), k[0, 0] / 0.75, rtol=0.03)
+
+
+def test_overfits_writes_checkpoint_and_plot_then_resumes(dataset, tmp_path, capsys):
+    out = tmp_path / "run" / "tiny.pt"
+    args = [
+        str(dataset),
+        "--config",
+        "tiny",
+        "--out",
+        str(out),
+        "--batch-size",
+        "8",
+        "--lr",
+        "1e-3",
+        "--quiet",
+    ]
+    assert main([*args, "--steps", "100", "--val-every", "50", *SET_ARGS]) == 0
+    ck = load_checkpoint(out)
+    assert ck.step == 100
+    assert ck.config.policy.cameras == ("front", "side") and ck.config.policy.image_size == (32, 32)
+    curve = [v for _, v in ck.extra["history"]["train"]]
+    assert len(curve) == 100
+    start, end = np.mean(curve[:5]), np.mean(curve[-10:])
+    assert end < 0.3 * start, (start, end)
+    assert [s for s, _ in ck.extra["history"]["val"]] == [50, 100]
+    png = out.with_name("tiny.loss.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # the trained policy, in robot units, predicts its training frames far better than their mean action
+    ds = LeRobotDataset(dataset)
+    train_eps = ck.extra["recipe"]["train_episodes"]
+    rows = np.concatenate([np.arange(ds.episodes[e].from_index, ds.episodes[e].to_index) for e in train_eps])
+    data = BCDataset(ds, ck.config.policy, ds.intrinsics, train_eps)
+    b = data.batch(torch.arange(len(data)))
+    with torch.no_grad():
+        pred = ck.policy(b["images"], b["intrinsics"], b["state"])[:, 0].numpy()  # (N, A)
+    target = ds.action[rows]
+    err = np.mean((pred - target) ** 2)
+    baseline = np.mean((target - target.mean(0)) ** 2)
+    assert err < 0.3 * baseline, (err, baseline)
+
+    assert main([str(dataset), "--out", str(out), "--resume", "--steps", "105", "--quiet"]) == 0
+    ck2 = load_checkpoint(out)
+    assert ck2.step == 105 and len(ck2.extra["history"]["train"]) == 105
+    assert ck2.config.policy == ck.config.policy and ck2.config.train.lr == 1e-3  # the run's settings kept
+    assert "resuming from" in capsys.readouterr().err
+
+
+def _small_cfg(**kw):
+    over = {k: tuple(v) if isinstance(v, list) else v for k, v in SMALL.items()}
+    return get_config("tiny", **{**over, **kw})
+
+
+def test_same_seed_same_curve_and_resume_continues_the_same_run(dataset, tmp_path):
+    cfg = _small_cfg(steps=8, batch_size=4, val_every=100)
+    a = train(dataset, cfg, tmp_path / "a.pt", progress=False)
+    b = train(dataset, cfg, tmp_path / "b.pt", progress=False)
+    assert a.train_curve == b.train_curve
+    c = train(
+        dataset, _small_cfg(steps=8, batch_size=4, val_every=100, seed=1), tmp_path / "c.pt", progress=False
+    )
+    assert c.train_curve != a.train_curve
+    # 4 steps, then resume for the other 4: the same 8 losses as the uninterrupted run
+    train(dataset, cfg, tmp_path / "d.pt", stop_after=4, progress=False)
+    d = train(dataset, None, tmp_path / "d.pt", resume=True, progress=False)
+    assert d.step == 8
+    np.testing.assert_allclose([v for _, v in d.train_curve], [v for _, v in a.train_curve], rtol=1e-5)
+
+
+def test_datasets_without_intrinsics_need_fov_or_implicit_mode(tmp_path, capsys):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=10, image_size=(32, 32), fov_deg=None)
+    base = [
+        str(root),
+        "--out",
+        str(tmp_path / "x.pt"),
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--quiet",
+        *SET_ARGS,
+    ]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert "no camera intrinsics" in err and "--fov DEG" in err and "--intrinsics implicit" in err
+    assert not (tmp_path / "x.pt").exists()
+
+    assert main([*base, "--intrinsics", "implicit"]) == 0
+    assert "implicit mode" in capsys.readouterr().err
+    ck = load_checkpoint(tmp_path / "x.pt")
+    assert ck.config.policy.intrinsics == "implicit" and not ck.policy.spec().intrinsics_required
+
+    assert main([*base, "--fov", "55"]) == 0
+    ck = load_checkpoint(tmp_path / "x.pt")
+    assert ck.config.policy.fov_deg == 55.0 and ck.extra["recipe"]["intrinsics_source"] == "fov"
+
+
+def test_bad_input_exits_2_with_a_message(dataset, tmp_path, capsys):
+    out = str(tmp_path / "x.pt")
+
+    def run(*argv):
+        code = main([*argv, "--quiet"])
+        return code, capsys.readouterr().err
+
+    code, err = run(str(tmp_path / "missing"), "--out", out)
+    assert code == 2 and "missing' does not exist" in err
+    code, err = run(str(dataset), "--config", "tinyy", "--out", out)
+    assert code == 2 and "unknown config 'tinyy'" in err and "'tiny'" in err
+    code, err = run(str(dataset), "--out", out, "--steps", "0")
+    assert code == 2 and "train.steps = 0 is invalid" in err
+    code, err = run(str(dataset), "--out", out, "--set", "fusion=sum")
+    assert code == 2 and "policy.fusion = 'sum' is invalid" in err
+    code, err = run(str(dataset), "--out", out, "--set", "colour=1")
+    assert code == 2 and "unknown setting 'colour'" in err
+    cfg_file = tmp_path / "cams.json"
+    cfg_file.write_text(json.dumps({"base": "tiny", "policy": {"cameras": ["left", "wrist"]}}))
+    code, err = run(str(dataset), "--config", str(cfg_file), "--out", out)
+    assert code == 2 and "['left', 'wrist']" in err and "['front', 'side']" in err
+    code, err = run(str(dataset), "--out", out, "--resume")
+    assert code == 2 and "x.pt' does not exist" in err
+    code, err = run(str(dataset), "--out", out, "--depth-pretrain-steps", "3", *SET_ARGS)
+    assert code == 2 and "has no depth" in err
+    with pytest.raises(SystemExit) as e:  # argparse: a non-number
+        main([str(dataset), "--out", out, "--steps", "many"])
+    assert e.value.code == 2
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_depth_pretraining_runs_before_policy_training(tmp_path, capsys):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=10, image_size=(32, 32), depth=True)
+    out = tmp_path / "d.pt"
+    argv = [str(root), "--out", str(out), "--steps", "2", "--batch-size", "4", "--depth-pretrain-steps", "20"]
+    assert main([*argv, "--quiet", *SET_ARGS]) == 0
+    first, last = load_checkpoint(out).extra["recipe"]["depth_pretrain_loss"]
+    assert last < first
+    assert "pretraining the depth net for 20 steps" in capsys.readouterr().err
+
+
+def test_divergence_stops_with_the_step_and_last_checkpoint(dataset, tmp_path, capsys):
+    out = tmp_path / "good.pt"
+    argv = [str(dataset), "--out", str(out), "--batch-size", "2", "--quiet"]
+    assert main([*argv, "--steps", "2", *SET_ARGS]) == 0
+    # weights gone bad (e.g. a diverged run's checkpoint): one NaN poisons every prediction
+    payload = torch.load(out, weights_only=True)
+    name = next(k for k, v in payload["state_dict"].items() if v.is_floating_point() and "action_out" in k)
+    payload["state_dict"][name].fill_(float("nan"))
+    torch.save(payload, tmp_path / "bad.pt")
+    code = main([*argv, "--steps", "4", "--resume", str(tmp_path / "bad.pt")])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "loss became nan at step 2" in err and "no checkpoint was written yet" in err
+    assert load_checkpoint(out).step == 2  # the good checkpoint was not overwritten
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_torchrun_environment_runs_distributed_data_parallel(dataset, tmp_path):
+    env = {
+        **os.environ,
+        "RANK": "0",
+        "LOCAL_RANK": "0",
+        "WORLD_SIZE": "1",
+        "MASTER_ADDR": "127.0.0.1",
+        "MASTER_PORT": str(_free_port()),
+        "OMP_NUM_THREADS": "1",
+    }
+    out = tmp_path / "ddp.pt"
+    argv = [
+        str(dataset),
+        "--out",
+        str(out),
+        "--steps",
+        "3",
+        "--batch-size",
+        "2",
+        "--device",
+        "cpu",
+        "--quiet",
+    ]
+    proc = subprocess.run(
+        [sys.executable, "-m", "nr3d_export.train", *argv, *SET_ARGS],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "1 processes" in proc.stderr
+    ck = load_checkpoint(out)
+    assert ck.step == 3 and ck.extra["recipe"]["world_size"] == 1
