@@ -14,8 +14,7 @@ RUN useradd --create-home --uid 1000 nr3d
 COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
 USER nr3d
-ENV NR3D_HOST=0.0.0.0 \
-    NR3D_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
+ENV NR3D_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
     NR3D_THREADS=0
 EXPOSE 8000 7447
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \

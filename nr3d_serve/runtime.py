@@ -20,6 +20,7 @@ import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from nr3d_serve.errors import CheckpointError, InputError, Nr3dError
+from nr3d_serve.errors import CheckpointError, ConfigError, InputError, Nr3dError
 from nr3d_serve.protocol import EncodedImage, FrameMessage
 from nr3d_serve.spec import ActionChunk, Observation, PolicySpec, intrinsics_from_fov, scale_intrinsics
 
@@ -312,6 +313,7 @@ class OnnxPolicy:
         seed: int = 0,
         max_image_pixels: int = 4096 * 4096,
         on_batch: Any = None,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
     ) -> None:
         import onnxruntime as ort  # the service's one heavy import, here rather than at module level
 
@@ -324,8 +326,14 @@ class OnnxPolicy:
         # idle intra-op threads would spin after each run, stealing the cores the next request's JPEG decode
         # needs (measured on 2 cores: 9.6 ms instead of 2 ms per 224x224 two-camera request)
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        missing = [p for p in providers if p not in ort.get_available_providers()]
+        if missing:
+            raise ConfigError(
+                f"onnxruntime execution providers {missing} are not available in this install"
+                f" (available: {ort.get_available_providers()}); for CUDA install onnxruntime-gpu"
+            )
         try:
-            self._sess = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+            self._sess = ort.InferenceSession(str(self.path), opts, providers=list(providers))
         except Exception as e:
             raise CheckpointError(f"{self.path}: onnxruntime cannot load it: {e}") from e
         self.spec = read_spec(dict(self._sess.get_modelmeta().custom_metadata_map), self.path)

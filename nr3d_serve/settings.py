@@ -49,6 +49,11 @@ class Settings(BaseSettings):
         0, ge=0, le=256, description="onnxruntime intra-op threads (0 = onnxruntime's choice)"
     )
     seed: int = Field(0, ge=0, description="seed of the generator that draws diffusion noise x_T")
+    providers: CsvList = Field(
+        default_factory=lambda: ["CPUExecutionProvider"],
+        description="onnxruntime execution providers in order of preference, comma-separated"
+        " (e.g. CUDAExecutionProvider,CPUExecutionProvider in the GPU image)",
+    )
 
     # --- micro-batching (runtime.Batcher)
     max_batch: int = Field(8, ge=1, le=256, description="most requests fused into one onnxruntime run")
@@ -92,7 +97,23 @@ class Settings(BaseSettings):
     )
     zenoh_workers: int = Field(16, ge=1, le=256, description="threads handling Zenoh frames and queries")
 
-    _split = field_validator("zenoh_listen", "zenoh_connect", "robots", mode="before")(_split_csv)
+    _split = field_validator("zenoh_listen", "zenoh_connect", "robots", "providers", mode="before")(
+        _split_csv
+    )
+
+    @field_validator("providers")
+    @classmethod
+    def _providers(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError(
+                "at least one onnxruntime execution provider is required, e.g. CPUExecutionProvider"
+            )
+        for p in v:
+            if not re.fullmatch(r"[A-Za-z]+ExecutionProvider", p):
+                raise ValueError(
+                    f"{p!r} is not an onnxruntime execution provider name (like CPUExecutionProvider)"
+                )
+        return v
 
     @field_validator("zenoh_listen", "zenoh_connect")
     @classmethod
