@@ -119,7 +119,8 @@ def test_cli_on_a_sim_frame_writes_clouds_figures_and_metrics(tmp_path, capsys) 
     )  # no temps
     rgb, depth, _ = viz.sim_frame("stack_cube", 1, "front", (48, 64))
     surface = (depth > 0) & (depth <= 5.0)
-    assert 0 < surface.sum() < surface.size  # the table and the background beyond it
+    # the sim's room (table and walls) bounds depth, so most pixels have a surface within 5 m
+    assert surface.sum() > 0.5 * surface.size
     for name in ("gt", *viz.CLOUD_NAMES):
         pts, col = _parse_ply(out / f"{name}.ply")
         assert len(pts) == surface.sum() and np.all(np.isfinite(pts))
