@@ -329,8 +329,8 @@ def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, int8: bool, lo
     res = lockstep_eval(model, task, recipe.eval_episodes)
     write_json(out, res)
     cmd = (
-        f"python experiments/paper_claim.py --tasks {task} --variants {v.name}{' --int8' if int8 else ''}"
-        f" --eval-episodes {recipe.eval_episodes}  # stage eval (lockstep_eval)"
+        f"python experiments/paper_claim.py --stages eval --tasks {task} --variants {v.name}"
+        f"{' --int8' if int8 else ''} --eval-episodes {recipe.eval_episodes}"
     )
     log.add("eval" + suffix, task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
     print(f"{task} {v.name}{suffix}: {res['successes']}/{res['episodes']} in {res['wall_s']} s", flush=True)
@@ -483,7 +483,15 @@ def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) 
 
 def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") -> None:
     results = load_results(root)
-    log = Log(root)
+    order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "ship")
+    entries = sorted(
+        Log(root).entries,
+        key=lambda e: (
+            TASKS.index(e["task"]) if e["task"] in TASKS else 9,
+            list(VARIANTS).index(e["variant"]) if e["variant"] in VARIANTS else -1,
+            order.index(e["stage"]) if e["stage"] in order else 9,
+        ),
+    )
     if results:
         plot(root, results, png)
     lines = [
@@ -582,7 +590,7 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
         "| stage | task | variant | wall s | finished (UTC) |",
         "|---|---|---|---|---|",
     ]
-    for e in log.entries:
+    for e in entries:
         lines.append(f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |")
     lines += [
         "",
@@ -591,7 +599,12 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
         "Every number above, reproduced stage by stage (each skips when its output exists):",
         "",
     ]
-    lines += ["```"] + [e["command"] for e in log.entries] + ["```", ""]
+    cmds = []
+    for e in entries:
+        if e["stage"] == "train" and "config" in e:
+            cmds.append(f"# {e['command'].split('--config ')[1].split()[0]}: {json.dumps(e['config'])}")
+        cmds.append(e["command"])
+    lines += ["```", *cmds, "```", ""]
     if notes:
         lines += [notes.rstrip(), ""]
     doc.parent.mkdir(parents=True, exist_ok=True)
