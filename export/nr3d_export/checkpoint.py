@@ -8,7 +8,6 @@ Writes are atomic (temporary file in the same directory, then ``os.replace``).
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import torch
 from nr3d_serve.errors import CheckpointError, ConfigError
 
 from .config import Nr3dConfig, config_from_dict, config_to_dict
+from .fileio import atomic_write
 from .model.policy import Nr3dPolicy
 
 CHECKPOINT_FORMAT = "nr3d-checkpoint"
@@ -67,17 +67,7 @@ def save_checkpoint(
         "optimizer_state": optimizer_state,
         "extra": dict(extra or {}),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def load_checkpoint(

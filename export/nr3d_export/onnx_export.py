@@ -17,9 +17,7 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
-import os
 import sys
-import tempfile
 import time
 import zipfile
 from collections.abc import Iterator
@@ -35,6 +33,7 @@ from onnx import TensorProto
 from nr3d_serve.errors import CheckpointError, ConfigError, DatasetError, ExportError, Nr3dError
 from nr3d_serve.spec import PolicySpec, intrinsics_from_fov
 
+from .fileio import atomic_write_bytes
 from .onnx_graph import DEFAULT_OPSET, add_missing_input, compose_diffusion, torch_to_onnx
 from .onnx_verify import PARITY_TOL, Feeds, ParityReport, check_model, make_session, parity
 
@@ -285,20 +284,6 @@ def read_spec(path: str | Path) -> PolicySpec:
     if meta.get(META_FORMAT) != ONNX_FORMAT_VERSION or META_SPEC not in meta:
         raise CheckpointError(f"{path}: not an nr3d policy (metadata {META_FORMAT!r}/{META_SPEC!r} missing)")
     return PolicySpec.from_json(meta[META_SPEC])
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # --- the library entry points ---------------------------------------------------------------------------------------

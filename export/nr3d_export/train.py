@@ -18,7 +18,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from nr3d_export.data.torch_dataset import (
     dataset_intrinsics,
     stats_to_torch,
 )
+from nr3d_export.fileio import atomic_write
 from nr3d_export.model.policy import Nr3dPolicy, build_policy
 from nr3d_serve.errors import CheckpointError, ConfigError, DatasetError, Nr3dError
 
@@ -203,14 +203,10 @@ def plot_curves(
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return path
 
 

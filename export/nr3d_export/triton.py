@@ -20,6 +20,8 @@ from onnx import TensorProto
 
 from nr3d_serve.errors import ConfigError, ExportError
 
+from .fileio import make_temp_dir
+
 _TRITON_TYPES = {
     TensorProto.UINT8: "TYPE_UINT8",
     TensorProto.FLOAT: "TYPE_FP32",
@@ -78,7 +80,7 @@ def write_triton_repository(
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     target = root / name
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=root))
+    tmp = make_temp_dir(root, prefix=f".{name}.")
     try:
         (tmp / str(version)).mkdir()
         (tmp / str(version) / "model.onnx").write_bytes(model_bytes)

@@ -26,13 +26,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from nr3d_export.fileio import atomic_write
 from nr3d_serve.errors import ConfigError, InputError, Nr3dError
 
 CLOUD_NAMES: tuple[str, ...] = ("naive", "noreal3d_paper", "noreal3d_default")
@@ -249,22 +249,6 @@ def shift_sweep(
 # ------------------------------------------------------------------------------------------------- files
 
 
-def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    """``write(tmp_path)`` into a temporary file next to ``path``, then rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the outputs from other users
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def ply_bytes(points: np.ndarray, colors: np.ndarray, binary: bool = True) -> bytes:
     """A PLY file of (N, 3) float points with (N, 3) uint8 colours (binary little-endian or ASCII)."""
     points = np.asarray(points, dtype="<f4").reshape(-1, 3)
@@ -304,7 +288,7 @@ def _write_bytes(path: Path, blob: bytes) -> None:
         with open(tmp, "wb") as f:
             f.write(blob)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def _side_view(ax, pts: np.ndarray, col: np.ndarray, ref: np.ndarray | None, lims, title: str) -> None:
@@ -378,7 +362,7 @@ def _write_figure(path: Path, fig) -> None:
     import matplotlib.pyplot as plt
 
     try:
-        _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     finally:
         plt.close(fig)
 

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from nr3d_export.fileio import atomic_write_bytes, make_temp_dir
 from nr3d_serve.errors import ConfigError, DatasetError
 
 CODEBASE_VERSION = "v3.0"
@@ -49,18 +49,6 @@ INTRINSICS_KEY = "nr3d.intrinsics"
 ACTION_KINDS_KEY = "nr3d.action_kinds"
 # Index columns every v3.0 data file carries besides the feature columns.
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _vector_column(rows: np.ndarray) -> pa.Array:
@@ -216,7 +204,7 @@ class LeRobotWriter:
             raise DatasetError(f"dataset directory {str(self.root)!r} already exists (pass overwrite=True)")
         self.overwrite = overwrite
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(tempfile.mkdtemp(dir=self.root.parent, prefix=f".{self.root.name}.partial-"))
+        self._tmp = make_temp_dir(self.root.parent, prefix=f".{self.root.name}.partial-")
         self._episode = _Episode()
         self._rows: dict[str, list[np.ndarray]] = {k: [] for k in (STATE_KEY, ACTION_KEY, *INDEX_COLUMNS)}
         self._png_rows: dict[str, list[bytes]] = {c: [] for c in self.cameras}
@@ -501,11 +489,11 @@ class LeRobotWriter:
                     "dtype": "float16",
                 }
             }
-        _atomic_write_bytes(self._tmp / "meta/info.json", json.dumps(info, indent=2).encode())
+        atomic_write_bytes(self._tmp / "meta/info.json", json.dumps(info, indent=2).encode())
         stats = {k: s.to_dict(self._frames, image=k.startswith(IMAGE_PREFIX)) for k, s in self._stats.items()}
         if not self.state_names:
             stats.pop(STATE_KEY)
-        _atomic_write_bytes(self._tmp / "meta/stats.json", json.dumps(stats, indent=2).encode())
+        atomic_write_bytes(self._tmp / "meta/stats.json", json.dumps(stats, indent=2).encode())
         tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
         pq.write_table(
             pa.table(
