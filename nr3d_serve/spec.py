@@ -19,6 +19,16 @@ ActionKind = Literal["continuous", "quaternion", "binary"]
 ACTION_KINDS: tuple[str, ...] = ("continuous", "quaternion", "binary")
 SPEC_FORMAT_VERSION = 1
 
+# The Koch-style arm's joints, named as LeRobot names them (docs/sim.md); actions and state add ``.pos``.
+KOCH_JOINTS: tuple[str, ...] = (
+    "shoulder_pan",
+    "shoulder_lift",
+    "elbow_flex",
+    "wrist_flex",
+    "wrist_roll",
+    "gripper",
+)
+
 
 @dataclass(frozen=True)
 class CameraSpec:

@@ -25,11 +25,11 @@ from typing import TYPE_CHECKING, Any
 
 from nr3d_clients.motors.base import MotorSpec
 from nr3d_serve.errors import ConfigError, SafetyError
+from nr3d_serve.spec import KOCH_JOINTS
 
 if TYPE_CHECKING:
     from nr3d_clients.sim.can_motors import SimMotorConfig
 
-KOCH_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 # Ranges (rad) from koch-arm.md (Menagerie model).
 KOCH_RANGES = {
     "shoulder_pan": (-2.2, 2.2),

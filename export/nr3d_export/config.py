@@ -17,16 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from nr3d_serve.errors import ConfigError
-from nr3d_serve.spec import ACTION_KINDS
+from nr3d_serve.spec import ACTION_KINDS, KOCH_JOINTS
 
-KOCH_JOINTS: tuple[str, ...] = (
-    "shoulder_pan",
-    "shoulder_lift",
-    "elbow_flex",
-    "wrist_flex",
-    "wrist_roll",
-    "gripper",
-)
 KOCH_NAMES: tuple[str, ...] = tuple(f"{j}.pos" for j in KOCH_JOINTS)
 # End-effector pose spec: position, orientation quaternion (w, x, y, z), gripper open/closed.
 EE_NAMES: tuple[str, ...] = ("x", "y", "z", "qw", "qx", "qy", "qz", "gripper")

@@ -18,15 +18,9 @@ import mujoco
 import numpy as np
 
 from nr3d_serve.errors import ConfigError
+from nr3d_serve.spec import KOCH_JOINTS
 
-JOINT_NAMES: tuple[str, ...] = (
-    "shoulder_pan",
-    "shoulder_lift",
-    "elbow_flex",
-    "wrist_flex",
-    "wrist_roll",
-    "gripper",
-)
+JOINT_NAMES: tuple[str, ...] = KOCH_JOINTS
 # Joint ranges (rad) from the published model.
 JOINT_RANGES: dict[str, tuple[float, float]] = {
     "shoulder_pan": (-2.2, 2.2),

@@ -16,12 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from nr3d_export.data.lerobot import LeRobotWriter
-from nr3d_serve.spec import intrinsics_from_fov
+from nr3d_serve.spec import KOCH_JOINTS, intrinsics_from_fov
 
 # The Koch arm's joint names as LeRobot writes them (same as nr3d_export.config.KOCH_NAMES).
-KOCH_NAMES = tuple(
-    f"{j}.pos" for j in ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
-)
+KOCH_NAMES = tuple(f"{j}.pos" for j in KOCH_JOINTS)
 
 
 def square_actions(x: float, y: float) -> np.ndarray:
