@@ -454,7 +454,8 @@ def test_cli_dry_run_over_zenoh_tracks_targets_reports_state_and_estops():
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         try:
             assert wait_for(lambda m: m.status == "holding", 30), f"no state from the bridge: {states[-1:]}"
-            np.testing.assert_allclose(states[-1].positions, 0.0, atol=1e-3)
+            # holding where it started (0): a jump would be tenths of a radian; PD hold under a loaded host sags ~1 mrad
+            np.testing.assert_allclose(states[-1].positions, 0.0, atol=0.01)
             goal = np.array([0.3, -0.3, 0.3, 0.2, 0.2, -0.3])
             pub = executor.declare_publisher("nr3d/dry/target")
             deadline = time.monotonic() + 15
