@@ -435,6 +435,18 @@ def load_results(root: Path) -> dict[tuple[str, str], dict[str, Any]]:
     return out
 
 
+def val_loss(root: Path, task: str, variant: str) -> tuple[float, float] | None:
+    """(validation, train) loss at the last step, from the trainer's log lines ``step N: train X, validation Y``."""
+    p = root / "logs" / f"train_{task}_{variant}.log"
+    if not p.is_file() or Log(root).find("train", task, variant) is None:  # finished trainings only
+        return None
+    last = [ln for ln in p.read_text().splitlines() if ln.startswith("step ") and "validation" in ln]
+    if not last:
+        return None
+    parts = last[-1].replace(",", "").split()
+    return float(parts[-1]), float(parts[3])
+
+
 def fmt(res: dict[str, Any] | None) -> str:
     if res is None:
         return "not run"
@@ -515,17 +527,30 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
         f, b, q = results.get((t, "fused")), results.get((t, "2d")), results.get((t, "fused.int8"))
         diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
         lines.append(f"| {t} | {fmt(f)} | {fmt(b)} | {fmt(q)} | {diff} |")
+    lines += [f"| {t} | not run | not run | not run | – |" for t in TASKS if t not in tasks]
     complete = [t for t in tasks if (t, "fused") in results and (t, "2d") in results]
     if complete:
         mf = np.mean([results[(t, "fused")]["success_rate"] for t in complete])
         mb = np.mean([results[(t, "2d")]["success_rate"] for t in complete])
         q8 = [results[(t, "fused.int8")]["success_rate"] for t in complete if (t, "fused.int8") in results]
-        mq = f"{np.mean(q8):.2f} ({len(q8)} tasks)" if q8 else "–"
+        mq = f"{np.mean(q8):.2f} ({len(q8)} task{'s' if len(q8) > 1 else ''})" if q8 else "–"
         lines.append(
             f"| **mean** ({len(complete)} of {len(TASKS)} tasks) | **{mf:.2f}** | **{mb:.2f}** | {mq} |"
             f" **{mf - mb:+.2f}** |"
         )
     lines += ["", "Targets of the issue: fused ≥ 2D-only + 0.15 (mean), touch_cube fused ≥ 0.9.", ""]
+    vl = [(t, v, val_loss(root, t, v)) for t in tasks for v in VARIANTS]
+    vl = [x for x in vl if x[2] is not None]
+    if vl:
+        lines += [
+            "Final losses of the behaviour-cloning objective (ACT: action MSE + 10·KL, normalised units) at the",
+            "last step, on the 5 held-out demonstration episodes (validation) and the last training batch:",
+            "",
+            "| task | variant | validation | train (last batch) |",
+            "|---|---|---|---|",
+        ]
+        lines += [f"| {t} | {VARIANTS[v].label} | {a:.4f} | {b:.4f} |" for t, v, (a, b) in vl]
+        lines.append("")
     abl_rows = [(t, a) for t in tasks for a in ABLATIONS if (t, a) in results]
     if abl_rows:
         lines += ["## Ablations", "", "| task | variant | overrides | success |", "|---|---|---|---|"]
@@ -637,7 +662,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
     p.add_argument("--doc", type=Path, default=REPO / "docs" / "results.md")
     p.add_argument("--png", type=Path, default=REPO / "docs" / "img" / "results.png")
-    p.add_argument("--notes", type=Path, default=None, help="markdown appended to the report")
+    p.add_argument(
+        "--notes",
+        type=Path,
+        default=REPO / "experiments" / "paper_claim_notes.md",
+        help="markdown appended to the report (the analysis of the figures)",
+    )
     return p
 
 
@@ -652,7 +682,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     root = args.root
     root.mkdir(parents=True, exist_ok=True)
-    notes = args.notes.read_text() if args.notes else ""
+    notes = args.notes.read_text() if args.notes and args.notes.is_file() else ""
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     if args.ablations:
