@@ -466,19 +466,26 @@ def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) 
     abl = [a for a in ABLATIONS if any((t, a) in results for t in tasks)]
     series += [(a, VARIANTS[a].label) for a in abl]
     fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
-    width = 0.8 / max(1, len(series))
-    for j, (key, label) in enumerate(series):
-        xs, ys, errs = [], [], [[], []]
-        for i, t in enumerate(tasks):
-            r = results.get((t, key))
-            if r is None:
-                continue
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    labelled: set[str] = set()
+    for i, t in enumerate(tasks):
+        present = [(j, key, label) for j, (key, label) in enumerate(series) if (t, key) in results]
+        width = 0.8 / max(1, len(present))
+        for n, (j, key, label) in enumerate(present):  # bars of one task side by side, centred on its tick
+            r = results[(t, key)]
             lo, hi = wilson(r["successes"], r["episodes"])
-            xs.append(i + (j - (len(series) - 1) / 2) * width)
-            ys.append(r["success_rate"])
-            errs[0].append(r["success_rate"] - lo)
-            errs[1].append(hi - r["success_rate"])
-        ax.bar(xs, ys, width * 0.95, yerr=errs, capsize=3, label=label)
+            x = i + (n - (len(present) - 1) / 2) * width
+            rate = r["success_rate"]
+            ax.bar(
+                x,
+                rate,
+                width * 0.95,
+                yerr=[[rate - lo], [hi - rate]],
+                capsize=3,
+                color=colors[j % len(colors)],
+                label=None if label in labelled else label,
+            )
+            labelled.add(label)
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (eval split)")
@@ -554,7 +561,7 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
     abl_rows = [(t, a) for t in tasks for a in ABLATIONS if (t, a) in results]
     if abl_rows:
         lines += ["## Ablations", "", "| task | variant | overrides | success |", "|---|---|---|---|"]
-        for t in tasks:
+        for t in sorted({t for t, _ in abl_rows}, key=TASKS.index):
             if (t, "fused") in results:
                 lines.append(f"| {t} | fused (reference) | fusion=add | {fmt(results[(t, 'fused')])} |")
             for a in ABLATIONS:
@@ -562,14 +569,16 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
                     sets = ", ".join(f"{k}={json.dumps(v)}" for k, v in VARIANTS[a].sets.items())
                     lines.append(f"| {t} | {VARIANTS[a].label} | {sets} | {fmt(results[(t, a)])} |")
         lines.append("")
-    svc = [(k, r) for k, r in results.items() if k[1].endswith(".service")]
+    svc = sorted(
+        ((k, r) for k, r in results.items() if k[1].endswith(".service")), key=lambda x: TASKS.index(x[0][0])
+    )
     if svc:
         lines += [
             "## Through the real service",
             "",
             "`nr3d-sim demo --model ...`: uvicorn subprocess, Zenoh on loopback, the arm in real time",
             "(`RealtimeRunner`) with the asynchronous chunk executor, the same eval-split seeds as the first",
-            "lockstep episodes.",
+            "lockstep episodes; frames travel as JPEG (quality 90) where training saw lossless PNG.",
             "",
             "| task | model | service (real time) | lockstep, same seeds |",
             "|---|---|---|---|",
