@@ -319,6 +319,23 @@ class Nr3dConfig:
 # Presets (an explicit registry). All default to the Koch joint-space spec with cameras ("front", "side").
 
 _TINY = PolicyConfig()
+# ACT as published (ResNet-18 layer4 -> width 512, 8 heads, FF 3200, 4 encoder layers, 1 decoder layer,
+# CVAE latent 32, chunk 100) at 224x224: the encoder sizes shared by the serving-size and paper presets.
+_ACT_224 = dataclasses.replace(
+    _TINY,
+    image_size=(224, 224),
+    backbone="resnet18",
+    depth_channels=(32, 64, 128),
+    hidden_dim=512,
+    n_heads=8,
+    ff_dim=3200,
+    enc_layers=4,
+    dec_layers=1,
+    vae_enc_layers=4,
+    latent_dim=32,
+    chunk_size=100,
+)
+
 PRESETS: dict[str, Nr3dConfig] = {
     # Small CNNs at 96x128: trains a useful policy on 2 CPU cores in minutes.
     "tiny": Nr3dConfig(_TINY, TrainConfig(), "tiny"),
@@ -330,39 +347,13 @@ PRESETS: dict[str, Nr3dConfig] = {
     ),
     # The low-cost-arm serving size used by the benchmarks: ResNet-18 at 224x224, two cameras, ACT as published.
     "resnet18_224": Nr3dConfig(
-        dataclasses.replace(
-            _TINY,
-            image_size=(224, 224),
-            backbone="resnet18",
-            depth_channels=(32, 64, 128),
-            hidden_dim=512,
-            n_heads=8,
-            ff_dim=3200,
-            enc_layers=4,
-            dec_layers=1,
-            vae_enc_layers=4,
-            latent_dim=32,
-            chunk_size=100,
-        ),
+        _ACT_224,
         TrainConfig(lr=1e-4, lr_backbone=1e-5, batch_size=8, steps=50_000, val_every=1000, ckpt_every=5000),
         "resnet18_224",
     ),
     # The paper's recipe: ResNet-50 at 224, AdamW with weight decay 0.05 and lr 1e-5.
     "paper": Nr3dConfig(
-        dataclasses.replace(
-            _TINY,
-            image_size=(224, 224),
-            backbone="resnet50",
-            depth_channels=(32, 64, 128),
-            hidden_dim=512,
-            n_heads=8,
-            ff_dim=3200,
-            enc_layers=4,
-            dec_layers=1,
-            vae_enc_layers=4,
-            latent_dim=32,
-            chunk_size=100,
-        ),
+        dataclasses.replace(_ACT_224, backbone="resnet50"),
         TrainConfig(lr=1e-5, weight_decay=0.05, batch_size=8, steps=100_000, val_every=2000, ckpt_every=5000),
         "paper",
     ),
