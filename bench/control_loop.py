@@ -14,23 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def export_tiny(out_dir: Path) -> Path:
@@ -40,36 +32,6 @@ def export_tiny(out_dir: Path) -> Path:
     if done.returncode != 0:
         raise SystemExit(f"tiny export failed:\n{done.stderr[-2000:]}")
     return Path(done.stdout.strip().splitlines()[-1])
-
-
-def start_service(model: Path, http_port: int, zenoh_port: int, threads: int, log: Path) -> subprocess.Popen:
-    env = dict(os.environ, NR3D_MODEL=str(model), NR3D_THREADS=str(threads))
-    env.update(NR3D_ZENOH_LISTEN=f"tcp/127.0.0.1:{zenoh_port}", NR3D_ZENOH_MODE="peer")
-    cmd = [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "nr3d_serve.app:app",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(http_port),
-    ]
-    proc = subprocess.Popen(
-        [*cmd, "--log-level", "warning"], env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT
-    )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"service exited: {log.read_text()[-2000:]}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/readyz", timeout=1) as r:
-                if r.status == 200:
-                    return proc
-        except OSError:
-            time.sleep(0.1)
-    proc.kill()
-    raise SystemExit("service not ready within 60 s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,20 +55,20 @@ def main(argv: list[str] | None = None) -> int:
     from nr3d_clients.sim.tasks import episode_seed
 
     from nr3d_serve.errors import MotorError
+    from nr3d_serve.process import ServiceProcess
     from nr3d_serve.remote import HttpPolicy, ZenohPolicy
     from nr3d_serve.zenoh_config import open_session
 
     tmp = Path(tempfile.mkdtemp(prefix="nr3d-bench-loop-"))
     model = args.model or export_tiny(tmp)
-    http_port, zenoh_port = free_port(), free_port()
-    proc = start_service(model, http_port, zenoh_port, args.threads, tmp / "service.log")
+    svc = ServiceProcess(model, log_path=tmp / "service.log", threads=args.threads).start()
     session = robot = None
     try:
         if args.transport == "zenoh":
-            session = open_session(robot_zenoh_config(f"tcp/127.0.0.1:{zenoh_port}"))
+            session = open_session(robot_zenoh_config(svc.endpoint))
             policy = ZenohPolicy(session, "bench", timeout=1.0)
         else:
-            policy = HttpPolicy(f"http://127.0.0.1:{http_port}", timeout=1.0, robot_id="bench")
+            policy = HttpPolicy(svc.url, timeout=1.0, robot_id="bench")
         robot = SimRobot(policy.spec, SimRobotConfig(task=args.task))
         robot.reset(seed=episode_seed("eval", 0))
         gil = args.gil_switch_ms / 1e3 if args.gil_switch_ms > 0 else None
@@ -167,8 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             robot.close()
         if session is not None:
             session.close()
-        proc.kill()
-        proc.wait(10)
+        svc.stop()
 
 
 if __name__ == "__main__":

@@ -9,14 +9,8 @@ resumes); ``nr3d-sim eval`` over HTTP prints its episode lines and the summary J
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import cv2
@@ -30,73 +24,17 @@ from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
 from nr3d_clients.robot import SimRobot, SimRobotConfig
 from nr3d_clients.sim.tasks import episode_seed
 
+from nr3d_serve.process import ServiceProcess, free_port
 from nr3d_serve.remote import ZenohPolicy
 from nr3d_serve.zenoh_config import open_session
 
 MAX_AGE_S = 0.5
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Service:
-    """``uvicorn nr3d_serve.app:app`` as a subprocess, HTTP and Zenoh on fixed loopback ports (restartable)."""
-
-    def __init__(self, model: Path, log_path: Path) -> None:
-        self.model, self.log_path = model, log_path
-        self.http_port, self.zenoh_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, timeout_s: float = 60.0) -> None:
-        env = dict(os.environ, NR3D_MODEL=str(self.model), NR3D_ZENOH_LISTEN=self.endpoint, NR3D_THREADS="1")
-        env["NR3D_ZENOH_MODE"] = "peer"
-        with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "uvicorn",
-                    "nr3d_serve.app:app",
-                    "--host",
-                    "127.0.0.1",
-                    "--port",
-                    str(self.http_port),
-                    "--log-level",
-                    "warning",
-                ],
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(
-                    f"service exited with {self.proc.returncode}: {self.log_path.read_text()[-2000:]}"
-                )
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=1.0) as r:
-                    if r.status == 200:
-                        return
-            except OSError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"service not ready within {timeout_s} s: {self.log_path.read_text()[-2000:]}")
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)  # a crash, not a graceful shutdown
-            self.proc.wait(10)
-
-
 @pytest.fixture(scope="module")
 def service(tiny_onnx, tmp_path_factory):
-    svc = Service(Path(tiny_onnx), tmp_path_factory.mktemp("svc") / "service.log")
+    # fixed ports for the module: the kill/restart test brings the service back at the same endpoint
+    svc = ServiceProcess(tiny_onnx, log_path=tmp_path_factory.mktemp("svc") / "service.log")
     svc.start()
     yield svc
     svc.kill()

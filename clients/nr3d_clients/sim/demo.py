@@ -17,20 +17,15 @@ import argparse
 import json
 import math
 import os
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from nr3d_serve.errors import ConfigError, TransportError
+from nr3d_serve.errors import ConfigError
+from nr3d_serve.process import ServiceProcess, free_port
 
 ROBOT_ID = "sim"
 
@@ -56,117 +51,49 @@ class DemoConfig:
             raise ConfigError(f"demo: time limit must be > 0 seconds, got {self.time_limit_s!r}")
 
 
-def free_port() -> int:
-    """A TCP port free on the loopback interface right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class ServiceProcess:
-    """``uvicorn nr3d_serve.app:app`` on loopback: HTTP on ``url``, Zenoh listening on ``endpoint``."""
-
-    def __init__(self, model: Path | None = None, threads: int = 1, log_dir: Path | None = None) -> None:
-        self.http_port, self.zenoh_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        self._tmp = None if log_dir is not None else tempfile.TemporaryDirectory(prefix="nr3d-demo-")
-        self.log_path = Path(log_dir if log_dir is not None else self._tmp.name) / "service.log"
-        # Only what the demo needs: an operator's NR3D_* settings (another model, a token, robots) stay out.
-        env = {k: v for k, v in os.environ.items() if not k.startswith("NR3D_")}
-        env.update(
-            NR3D_ZENOH_MODE="peer",
-            NR3D_ZENOH_LISTEN=self.endpoint,
-            NR3D_THREADS=str(threads),
-            NR3D_INSTANCE=f"demo-{os.getpid()}",
-        )
-        if model is not None:
-            env["NR3D_MODEL"] = str(Path(model).resolve())
-        self._env = env
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self, timeout_s: float = 90.0) -> None:
-        """Start the process and wait until ``/readyz`` answers 200 (model loaded, Zenoh up)."""
-        cmd = [sys.executable, "-m", "uvicorn", "nr3d_serve.app:app", "--host", "127.0.0.1"]
-        cmd += ["--port", str(self.http_port), "--log-level", "warning"]
-        with open(self.log_path, "wb") as log:
-            self.proc = subprocess.Popen(cmd, env=self._env, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise TransportError(
-                    f"the service exited with code {self.proc.returncode} before it was ready:\n{self.log_tail()}"
-                )
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=2.0) as r:
-                    if r.status == 200:
-                        return
-            except (urllib.error.URLError, ConnectionError, TimeoutError):
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise TransportError(f"the service was not ready within {timeout_s} s:\n{self.log_tail()}")
-
-    def policy_info(self) -> dict[str, Any]:
-        """``GET /v1/policy``: what the service serves (model_id, cameras, chunk, ...)."""
-        with urllib.request.urlopen(self.url + "/v1/policy", timeout=5.0) as r:
-            return json.loads(r.read())
-
-    def log_tail(self, chars: int = 3000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-chars:]
-        except OSError:
-            return ""
-
-    def stop(self, timeout_s: float = 15.0) -> int | None:
-        """SIGTERM (uvicorn's graceful shutdown), SIGKILL after ``timeout_s``; returns the exit code."""
-        rc = None
-        if self.proc is not None:
-            if self.proc.poll() is None:
-                self.proc.send_signal(signal.SIGTERM)
-                try:
-                    self.proc.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait(10)
-            rc = self.proc.returncode
-        if self._tmp is not None:
-            self._tmp.cleanup()
-            self._tmp = None
-        return rc
-
-    def __enter__(self) -> ServiceProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-
 def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> dict[str, Any]:
     """Start the service, run ``cfg.episodes`` closed-loop episodes over Zenoh, stop it; the summary dict."""
-    from nr3d_clients.sim.evaluate import EvalConfig, evaluate, remote_policy
+    from nr3d_clients.sim.evaluate import EvalConfig
 
     ecfg = EvalConfig(task=cfg.task, episodes=cfg.episodes, seed=cfg.seed, time_limit_s=cfg.time_limit_s)
     t0 = time.monotonic()
-    with ServiceProcess(cfg.model, cfg.threads) as svc:
-        svc.start(cfg.ready_timeout_s)
-        info = svc.policy_info()
-        say(
-            f"service ready at {svc.url} (zenoh {svc.endpoint}) in {time.monotonic() - t0:.1f} s: "
-            f"model {info['model_id']!r}, cameras {[c['name'] for c in info['cameras']]}"
+    # Only what the demo needs: an operator's NR3D_* settings (another model, a token, robots) stay out.
+    with tempfile.TemporaryDirectory(prefix="nr3d-demo-") as tmp:
+        svc = ServiceProcess(
+            cfg.model,
+            log_path=Path(tmp) / "service.log",
+            threads=cfg.threads,
+            clean_env=True,
+            env={"NR3D_INSTANCE": f"demo-{os.getpid()}"},
         )
-        conn = argparse.Namespace(zenoh=svc.endpoint, http=None, robot_id=ROBOT_ID, timeout=2.0, token=None)
-        policy, close = remote_policy(conn)
         try:
-            summary = evaluate(policy, ecfg, on_episode=say)
+            svc.start(cfg.ready_timeout_s)
+            summary = _episodes(svc, ecfg, say, t0)
         finally:
-            close()
+            svc.stop()
     summary.update(
         served_model=str(cfg.model) if cfg.model is not None else "default",
         transport="zenoh",
         wall_s=round(time.monotonic() - t0, 1),
     )
     return summary
+
+
+def _episodes(svc: ServiceProcess, ecfg: Any, say: Callable[[str], None], t0: float) -> dict[str, Any]:
+    """The closed-loop episodes against a ready service, over Zenoh."""
+    from nr3d_clients.sim.evaluate import evaluate, remote_policy
+
+    info = svc.get_json("/v1/policy")
+    say(
+        f"service ready at {svc.url} (zenoh {svc.endpoint}) in {time.monotonic() - t0:.1f} s: "
+        f"model {info['model_id']!r}, cameras {[c['name'] for c in info['cameras']]}"
+    )
+    conn = argparse.Namespace(zenoh=svc.endpoint, http=None, robot_id=ROBOT_ID, timeout=2.0, token=None)
+    policy, close = remote_policy(conn)
+    try:
+        return evaluate(policy, ecfg, on_episode=say)
+    finally:
+        close()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
