@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from nr3d_serve.errors import ConfigError
-from nr3d_serve.process import ServiceProcess, free_port
+from nr3d_serve.process import ServiceProcess
 
 ROBOT_ID = "sim"
 
@@ -124,4 +124,4 @@ def run_cli(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["DemoConfig", "ServiceProcess", "add_arguments", "free_port", "run_cli", "run_demo"]
+__all__ = ["DemoConfig", "add_arguments", "run_cli", "run_demo"]
