@@ -108,6 +108,7 @@ class PolicyConfig:
     depth_model: str = "unet"
     depth_model_path: str | None = None  # local Depth Anything V2 directory (depth_model="depth_anything_v2")
     depth_channels: tuple[int, ...] = (16, 32, 64)
+    depth_scale: int = 1  # the U-Net sees the image average-pooled by this factor; disparity upsampled back
     # --- heads ---
     head: str = "act"
     hidden_dim: int = 128
@@ -206,6 +207,14 @@ class PolicyConfig:
             )
         if not self.depth_channels or not all(isinstance(c, int) and c >= 4 for c in self.depth_channels):
             _fail(s, "depth_channels", self.depth_channels, "a non-empty tuple of integers >= 4")
+        _check_int(s, "depth_scale", self.depth_scale, 1, 8)
+        if self.depth_scale > 1 and any(d % self.depth_scale for d in self.image_size):
+            _fail(
+                s,
+                "depth_scale",
+                self.depth_scale,
+                f"a factor that divides the image size {tuple(self.image_size)} (e.g. 1 or 2)",
+            )
         _check_choice(s, "head", self.head, HEADS)
         _check_int(s, "hidden_dim", self.hidden_dim, 8)
         _check_int(s, "n_heads", self.n_heads, 1)
@@ -326,6 +335,7 @@ _ACT_224 = dataclasses.replace(
     image_size=(224, 224),
     backbone="resnet18",
     depth_channels=(32, 64, 128),
+    depth_scale=2,  # depth U-Net at 112x112: a quarter of its FLOPs (docs/export.md, "Speed")
     hidden_dim=512,
     n_heads=8,
     ff_dim=3200,

@@ -100,13 +100,11 @@ def test_forward_and_backward_every_variant(head: str, fusion: str, intrinsics: 
     assert policy.spec().intrinsics_required == (intrinsics == "explicit" and fusion != "none")
 
 
-@pytest.mark.parametrize("fusion", FUSIONS)
-def test_tiny_act_exports_to_onnx_with_dynamic_batch(fusion: str, tmp_path) -> None:
+def export_tiny(cfg: PolicyConfig, path) -> tuple[torch.nn.Module, object]:
+    """Export a fresh policy of ``cfg`` with a dynamic batch axis; (policy, onnxruntime session)."""
     ort = pytest.importorskip("onnxruntime")
-    cfg = small_cfg("act", fusion=fusion)
     policy = build_policy(cfg).eval()
     b = make_batch(cfg, b=2)
-    path = tmp_path / "p.onnx"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
@@ -119,7 +117,13 @@ def test_tiny_act_exports_to_onnx_with_dynamic_batch(fusion: str, tmp_path) -> N
             opset_version=17,
             dynamo=False,
         )
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return policy, ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_tiny_act_exports_to_onnx_with_dynamic_batch(fusion: str, tmp_path) -> None:
+    cfg = small_cfg("act", fusion=fusion)
+    policy, sess = export_tiny(cfg, tmp_path / "p.onnx")
     b3 = make_batch(cfg, b=3, seed=1)  # another batch size than traced
     names = {i.name for i in sess.get_inputs()}
     feed = {k: b3[k].numpy() for k in ("images", "intrinsics", "state") if k in names}
@@ -363,6 +367,34 @@ def test_ssi_loss_is_zero_for_an_affine_copy() -> None:
     assert torch.isfinite(ssi_loss(torch.ones_like(target), target))
 
 
+def test_depth_scale_runs_the_unet_on_a_pooled_image_and_keeps_the_size(tmp_path) -> None:
+    """depth_scale=2: same parameters, full-size disparity out, the U-Net itself sees a quarter of the pixels,
+    and the whole policy exports with parity."""
+    torch.manual_seed(0)
+    full, half = DepthUNet((8, 16)), DepthUNet((8, 16), scale=2)
+    half.load_state_dict(full.state_dict())  # no parameter depends on the scale
+    x = torch.randn(2, 3, 32, 48)
+    seen: list[tuple[int, ...]] = []
+    half.stem.register_forward_hook(lambda _m, _i, out: seen.append(tuple(out.shape[-2:])))
+    with torch.no_grad():
+        y = half(x)
+        # the same as running the full-resolution net on the pooled image and upsampling its output
+        ref = torch.nn.functional.interpolate(
+            full(torch.nn.functional.avg_pool2d(x, 2)), size=(32, 48), mode="bilinear", align_corners=False
+        )
+    assert y.shape == (2, 1, 32, 48) and seen == [(16, 24)]
+    torch.testing.assert_close(y, ref)
+
+    cfg = small_cfg("act", depth_scale=2)
+    policy, sess = export_tiny(cfg, tmp_path / "p.onnx")
+    b = make_batch(cfg, b=2)
+    feed = {k: b[k].numpy() for k in ("images", "intrinsics", "state")}
+    (out,) = sess.run(None, feed)
+    with torch.no_grad():
+        np.testing.assert_allclose(out, policy(b["images"], b["intrinsics"], b["state"]).numpy(), atol=1e-4)
+    assert get_config("resnet18_224").policy.depth_scale == 2
+
+
 def test_depth_pretraining_lowers_the_ssi_loss() -> None:
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
@@ -428,6 +460,8 @@ def test_presets_and_round_trip(tmp_path) -> None:
         ({"steps": -3}, "steps = -3"),
         ({"head": "diffusion", "chunk_size": 15}, "chunk_size = 15"),
         ({"hidden_dim": 30, "n_heads": 4}, "hidden_dim = 30"),
+        ({"depth_scale": 0}, "depth_scale = 0"),
+        ({"depth_scale": 5}, "divides the image size (96, 128)"),
     ],
 )
 def test_config_validation_quotes_the_bad_value(overrides: dict, quoted: str) -> None:

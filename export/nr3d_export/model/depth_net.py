@@ -30,10 +30,16 @@ def _conv_block(c_in: int, c_out: int, stride: int) -> nn.Sequential:
 
 
 class DepthUNet(nn.Module):
-    """A small U-Net: len(channels) stride-2 stages down, bilinear up with skips, one disparity channel out."""
+    """A small U-Net: len(channels) stride-2 stages down, bilinear up with skips, one disparity channel out.
 
-    def __init__(self, channels: tuple[int, ...] = (16, 32, 64)) -> None:
+    ``scale`` > 1 runs the U-Net on the input average-pooled by that factor and upsamples its disparity
+    bilinearly back to the input size: 1/scale² of the FLOPs (at 224x224 the full-resolution U-Net costs more
+    than both ResNet-18s together). No parameters depend on it, so a checkpoint loads at any scale.
+    """
+
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64), scale: int = 1) -> None:
         super().__init__()
+        self.scale = scale
         self.stem = _conv_block(3, channels[0], 1)
         self.down = nn.ModuleList(_conv_block(a, b, 2) for a, b in itertools.pairwise(channels))
         ups = list(reversed(channels))
@@ -42,6 +48,14 @@ class DepthUNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) normalised RGB -> (B, 1, H, W) relative disparity (arbitrary scale and shift)."""
+        if self.scale > 1:
+            size = x.shape[-2:]
+            x = F.avg_pool2d(x, self.scale)
+            y = self._unet(x)
+            return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+        return self._unet(x)
+
+    def _unet(self, x: torch.Tensor) -> torch.Tensor:
         skips = [self.stem(x)]  # (B, c0, H, W)
         for stage in self.down:
             skips.append(stage(skips[-1]))  # (B, ci, H/2^i, W/2^i)
@@ -81,10 +95,15 @@ class DepthAnythingV2(nn.Module):
         return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
 
 
-def build_depth_net(kind: str, channels: tuple[int, ...], path: str | None = None) -> nn.Module:
-    """The explicit registry of depth models: "unet" (ours, default) or "depth_anything_v2" (local weights)."""
+def build_depth_net(
+    kind: str, channels: tuple[int, ...], path: str | None = None, scale: int = 1
+) -> nn.Module:
+    """The explicit registry of depth models: "unet" (ours, default) or "depth_anything_v2" (local weights).
+
+    ``scale``: the U-Net's input downsampling factor (Depth Anything resizes to its own patch grid anyway).
+    """
     if kind == "unet":
-        return DepthUNet(channels)
+        return DepthUNet(channels, scale)
     if kind == "depth_anything_v2":
         return DepthAnythingV2(path or "")
     raise ConfigError(f"unknown depth model {kind!r}; expected 'unet' or 'depth_anything_v2'")

@@ -89,7 +89,9 @@ class Nr3dPolicy(nn.Module):
         # 3DStructureFormer (absent for the 2D-only baseline)
         self.depth_net = self.backbone_3d = self.fusion = self.implicit_k = None
         if cfg.uses_3d:
-            self.depth_net = build_depth_net(cfg.depth_model, cfg.depth_channels, cfg.depth_model_path)
+            self.depth_net = build_depth_net(
+                cfg.depth_model, cfg.depth_channels, cfg.depth_model_path, cfg.depth_scale
+            )
             self.backbone_3d = build_backbone(cfg.backbone, **bb)
             self.fusion = build_fusion(cfg.fusion, c, cfg.n_heads, grid)
             if cfg.intrinsics == "implicit":
