@@ -39,7 +39,9 @@ ACTIONS_QOS: dict[str, Any] = {
     "priority": zenoh.Priority.INTERACTIVE_HIGH,
     "congestion_control": zenoh.CongestionControl.DROP,
 }
-REPLY_QOS: dict[str, Any] = {"express": True, "priority": zenoh.Priority.INTERACTIVE_HIGH}
+# A reply travels at the priority of the query it answers (zenoh >= 1.x ignores, and warns about, a priority
+# given to Query.reply): the clients query at INTERACTIVE_HIGH.
+REPLY_QOS: dict[str, Any] = {"express": True}
 
 
 def robot_of(key: str) -> str:
