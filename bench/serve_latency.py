@@ -62,9 +62,9 @@ def make_model(config: str, out: Path) -> tuple[Path, str]:
         ckpt = out / f"{config}.pt"
         save_checkpoint(ckpt, policy, cfg)
         onnx_path = out / f"{config}.onnx"
-        export_checkpoint(ckpt, onnx_path)
+        export_checkpoint(ckpt, onnx_path, log=lambda *a: print(*a, file=sys.stderr))  # stdout: the JSON only
         return onnx_path, "exporter"
-    except Exception as e:  # exporter not landed or its API differs: fall back, and say so
+    except Exception as e:  # no torch here (a service-only install): fall back, and say so
         from contract_model import build_contract_model
 
         path = build_contract_model(
