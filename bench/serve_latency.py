@@ -8,7 +8,8 @@ What it measures (frames are two JPEG images at the model's input size, encoded 
 - http_e2e_ms_*: HttpPolicy round trip (protocol frame POSTed on a kept-alive connection), sequential;
 - *_overhead_ms_p50: p50 of (e2e - that request's server inference time);
 - robots concurrent robots (own zenoh session each, closed loop): batched_fps vs sequential_fps (one robot), p99,
-  and that every request got exactly its own answer (lost, duplicated);
+  and that every request got exactly its own answer (lost, duplicated); with --replicas N they are spread over N
+  service processes, each serving its own robots (NR3D_ROBOTS), as a fleet deployment would;
 - rss_mb_1k / rss_mb_10k: the server's resident memory after 1k and 10k requests.
 
 --config builds the model with the exporter (nr3d_export) when it is available, else a contract-conforming
@@ -176,6 +177,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rss-requests", type=int, default=10_000)
     ap.add_argument("--max-batch", type=int, default=8)
     ap.add_argument("--window-ms", type=float, default=1.0)
+    ap.add_argument(
+        "--replicas",
+        type=int,
+        default=1,
+        help="service processes for the concurrent robots, each serving its share (NR3D_ROBOTS); the"
+        " single-robot figures use the first",
+    )
     args = ap.parse_args(argv)
 
     tmp = Path(tempfile.mkdtemp(prefix="nr3d-bench-"))
@@ -225,11 +233,25 @@ def main(argv: list[str] | None = None) -> int:
         "NR3D_BATCH_WINDOW_MS": str(args.window_ms),
         "NR3D_MAX_FRAME_AGE_MS": "0",
     }
-    srv = Server(env, tmp / "server.log")
+    names = [f"r{i}" for i in range(args.robots)]
+
+    def replica_env(k: int) -> dict[str, str]:
+        if args.replicas == 1:
+            return env
+        share = ",".join(r for i, r in enumerate(names) if i % args.replicas == k)  # r0 is replica 0's
+        return {**env, "NR3D_ROBOTS": share, "NR3D_INSTANCE": f"bench-{k}"}
+
+    servers = [Server(replica_env(k), tmp / f"server{k}.log") for k in range(args.replicas)]
+    srv = servers[0]
+
+    def all_metric(name: str) -> float:
+        return sum(metric_value(s.metrics(), name) for s in servers)
+
     out: dict[str, object] = {"config": args.config if args.model is None else None, "model": str(model)}
     out["model_source"] = source
     try:
-        srv.wait_ready()
+        for s in servers:
+            s.wait_ready()
         zconf = build_zenoh_config("peer", connect=srv.zenoh)
         session = open_session(zconf)
         time.sleep(0.5)
@@ -244,12 +266,13 @@ def main(argv: list[str] | None = None) -> int:
         seq_fps = 1e3 / float(np.mean(z_e2e))
 
         # concurrent robots, closed loop, own session each
-        sessions = [open_session(build_zenoh_config("peer", connect=srv.zenoh)) for _ in range(args.robots)]
+        every = [s.zenoh for s in servers]
+        sessions = [open_session(build_zenoh_config("peer", connect=every)) for _ in range(args.robots)]
         time.sleep(0.5)
-        pols = [ZenohPolicy(s, f"r{i}", timeout=30.0) for i, s in enumerate(sessions)]
+        pols = [ZenohPolicy(s, r, timeout=30.0) for r, s in zip(names, sessions, strict=True)]
         for p in pols:
             timed(p, make, p.robot_id, 3)
-        before = srv.metrics()
+        runs0, reqs0 = all_metric("nr3d_batch_size_count"), all_metric("nr3d_batch_size_sum")
         stop = threading.Event()
         lat: list[list[float]] = [[] for _ in pols]
         sent = [0] * len(pols)
@@ -277,11 +300,10 @@ def main(argv: list[str] | None = None) -> int:
         for t in threads:
             t.join()
         wall = time.perf_counter() - t0
-        after = srv.metrics()
         answered = sum(len(x) for x in lat)
         all_lat = [v for x in lat for v in x]
-        runs = metric_value(after, "nr3d_batch_size_count") - metric_value(before, "nr3d_batch_size_count")
-        reqs = metric_value(after, "nr3d_batch_size_sum") - metric_value(before, "nr3d_batch_size_sum")
+        runs = all_metric("nr3d_batch_size_count") - runs0
+        reqs = all_metric("nr3d_batch_size_sum") - reqs0
 
         # memory: continue with all robots until 1k, then 10k requests in total since start
         def burst(total: int) -> None:
@@ -297,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
 
         rss_1k = rss_10k = float("nan")
         if args.rss_requests >= 1000:  # --rss-requests 0 skips this (slow models)
-            done = int(metric_value(srv.metrics(), "nr3d_batch_size_sum"))
+            done = int(all_metric("nr3d_batch_size_sum"))
             burst(max(0, 1000 - done))
             rss_1k = rss_mb(srv.proc.pid)
             burst(max(0, args.rss_requests - 1000))
@@ -336,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
                 "http_multipart_e2e_ms_p50": round(pct(mp_e2e, 50), 3),
                 "http_overhead_ms_p50": round(pct([e - i for e, i in zip(h_e2e, h_inf, strict=True)], 50), 3),
                 "robots": len(pols),
+                "replicas": args.replicas,
                 "sequential_fps": round(seq_fps, 2),
                 "batched_fps": round(batched_fps, 2),
                 "batched_over_sequential": round(batched_fps / seq_fps, 3),
@@ -347,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
                 "answered": answered,
                 "lost": sum(sent) - answered,
                 "wrong_or_duplicated": sum(wrong),
-                "rss_requests": int(metric_value(srv.metrics(), "nr3d_batch_size_sum")),
+                "rss_requests": int(all_metric("nr3d_batch_size_sum")),  # RSS: of the first replica
                 "rss_mb_1k": None if np.isnan(rss_1k) else round(rss_1k, 1),
                 "rss_mb_10k": None if np.isnan(rss_10k) else round(rss_10k, 1),
                 "rss_growth_pct": None if np.isnan(rss_1k) else round(100 * (rss_10k - rss_1k) / rss_1k, 2),
@@ -355,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
     finally:
-        srv.stop()
+        for s in servers:
+            s.stop()
     print(json.dumps(out))
     return 0
 
