@@ -102,9 +102,12 @@ def error_response(
 
 
 # --- dependencies ------------------------------------------------------------------------------------------
+# ``async def`` although none of them awaits: FastAPI runs a plain ``def`` dependency on its thread pool, and on
+# /v1/act the three hand-offs that cost (get_service, require_token, ready_service) came before the one to
+# the inference thread.
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
     return request.app.state.service
 
 
@@ -116,7 +119,7 @@ ServiceDep = Annotated[Any, Depends(get_service)]
 _bearer = HTTPBearer(auto_error=False, description="required when NR3D_API_TOKEN is set")
 
 
-def require_token(
+async def require_token(
     service: ServiceDep,
     cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
@@ -129,7 +132,7 @@ def require_token(
         raise ApiError(401, "unauthorized", "missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
 
 
-def ready_service(service: ServiceDep) -> Service:
+async def ready_service(service: ServiceDep) -> Service:
     if service.policy is None:
         raise ApiError(503, "unavailable", "the policy is not loaded")
     return service
@@ -144,13 +147,13 @@ v1 = APIRouter(prefix="/v1", tags=["policy"], dependencies=[Depends(require_toke
 
 
 @ops.get("/healthz", response_model=Health)
-def healthz() -> Health:
+async def healthz() -> Health:
     """The process is alive."""
     return Health(status="ok")
 
 
 @ops.get("/readyz", response_model=Ready, responses={503: {"model": Ready}})
-def readyz(service: ServiceDep) -> Any:
+async def readyz(service: ServiceDep) -> Any:
     """Ready to serve: the model is loaded and, when enabled, the Zenoh session is up."""
     model = service.policy is not None
     zen = None if not service.settings.zenoh_enabled else bool(service.zenoh is not None and service.zenoh.up)
@@ -160,14 +163,14 @@ def readyz(service: ServiceDep) -> Any:
 
 
 @ops.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
-def metrics(service: ServiceDep) -> Response:
+async def metrics(service: ServiceDep) -> Response:
     """Prometheus metrics."""
     data, ctype = service.metrics.render()
     return Response(data, media_type=ctype)
 
 
 @v1.get("/policy", response_model=PolicyInfo)
-def policy_info(service: ReadyDep) -> PolicyInfo:
+async def policy_info(service: ReadyDep) -> PolicyInfo:
     """What the policy reads and answers: cameras and image size, state and action names, chunk, fps, head."""
     spec = service.policy.spec
     return PolicyInfo(
