@@ -17,6 +17,7 @@ USER nr3d
 ENV NR3D_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
     NR3D_THREADS=0
 EXPOSE 8000 7447
+# healthy = ready: the model is loaded and the Zenoh session is up (/readyz answers 503 until then)
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
-  CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz').status==200 else 1)"
+  CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz').status==200 else 1)"
 CMD ["uvicorn", "nr3d_serve.app:app", "--host", "0.0.0.0", "--port", "8000"]

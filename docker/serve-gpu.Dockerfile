@@ -19,4 +19,7 @@ USER nr3d
 ENV NR3D_PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider \
     NR3D_ZENOH_LISTEN=tcp/0.0.0.0:7447
 EXPOSE 8000 7447
+# healthy = ready: the model is loaded on its execution provider and the Zenoh session is up
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s \
+  CMD python3 -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz').status==200 else 1)"
 CMD ["uvicorn", "nr3d_serve.app:app", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,149 @@
+"""docker/: what can be checked without a Docker engine (none runs on CI's machine).
+
+Every file the images COPY exists, every command they run parses with the project's own parsers or imports,
+the health check polls a route the service really has, every NR3D_* variable they set is a valid setting, and
+the compose file wires the arm to start only once the service is ready.
+"""
+
+from __future__ import annotations
+
+import shlex
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import pytest
+
+yaml = pytest.importorskip("yaml")
+
+REPO = Path(__file__).resolve().parents[1]
+DOCKER = REPO / "docker"
+DOCKERFILES = sorted(DOCKER.glob("*.Dockerfile"))
+
+
+def instructions(path: Path) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) of a Dockerfile, with continuation lines joined and comments dropped."""
+    out: list[tuple[str, str]] = []
+    buf = ""
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not buf and (not line or line.startswith("#")):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        buf += line
+        word, _, rest = buf.partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    return out
+
+
+def exec_form(args: str) -> list[str]:
+    """A CMD/ENTRYPOINT in JSON (exec) form -> argv."""
+    import json
+
+    argv = json.loads(args)
+    assert isinstance(argv, list) and all(isinstance(a, str) for a in argv), args
+    return argv
+
+
+def env_of(path: Path) -> dict[str, str]:
+    env: dict[str, str] = {}
+    for word, rest in instructions(path):
+        if word == "ENV":
+            for item in shlex.split(rest):
+                k, _, v = item.partition("=")
+                env[k] = v
+    return env
+
+
+def scripts() -> set[str]:
+    """The console scripts the installed distribution declares."""
+    return {e.name for e in entry_points(group="console_scripts") if e.value.startswith("nr3d_")}
+
+
+def test_there_are_the_three_images_and_the_compose_file() -> None:
+    names = {p.name for p in DOCKERFILES}
+    assert {"serve-cpu.Dockerfile", "serve-gpu.Dockerfile", "sim.Dockerfile"} <= names
+    assert (DOCKER / "compose.yaml").is_file()
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_every_copied_path_exists_in_the_build_context(dockerfile: Path) -> None:
+    copies = [rest for word, rest in instructions(dockerfile) if word == "COPY" and "--from" not in rest]
+    assert copies
+    for rest in copies:
+        *sources, _dest = shlex.split(rest)
+        for src in sources:
+            assert (REPO / src).exists(), f"{dockerfile.name}: COPY {src} — no such path in the repository"
+
+
+@pytest.mark.parametrize("name", ["serve-cpu.Dockerfile", "serve-gpu.Dockerfile"])
+def test_serving_images_run_the_app_and_check_readiness(name: str, monkeypatch) -> None:
+    path = DOCKER / name
+    ins = instructions(path)
+    cmd = exec_form(next(rest for word, rest in ins if word == "CMD"))
+    assert cmd[:2] == ["uvicorn", "nr3d_serve.app:app"]
+    import importlib
+
+    module, _, attr = cmd[1].partition(":")
+    assert hasattr(importlib.import_module(module), attr)
+    # the health check must poll a route the service has, and the one that means "ready to serve"
+    check = next(rest for word, rest in ins if word == "HEALTHCHECK")
+    assert (
+        "http://127.0.0.1:8000/readyz" in check and "--port" in cmd and cmd[cmd.index("--port") + 1] == "8000"
+    )
+    from nr3d_serve.app import create_app
+
+    assert "/readyz" in create_app().openapi()["paths"]
+    # every NR3D_* variable the image sets is a valid setting
+    from nr3d_serve.settings import load_settings
+
+    for k, v in env_of(path).items():
+        if k.startswith("NR3D_"):
+            monkeypatch.setenv(k, v)
+    s = load_settings()
+    assert s.zenoh_listen == ["tcp/0.0.0.0:7447"]
+    if name == "serve-gpu.Dockerfile":
+        assert s.providers[0] == "CUDAExecutionProvider"
+
+
+def test_no_torch_in_the_serving_images() -> None:
+    for name in ("serve-cpu.Dockerfile", "serve-gpu.Dockerfile"):
+        runs = " ".join(rest for word, rest in instructions(DOCKER / name) if word == "RUN")
+        assert "torch" not in runs and "[train]" not in runs and "[dev]" not in runs, name
+
+
+def test_sim_image_runs_a_real_nr3d_sim_command() -> None:
+    from nr3d_clients.sim.cli import build_parser
+
+    ins = instructions(DOCKER / "sim.Dockerfile")
+    entry = exec_form(next(rest for word, rest in ins if word == "ENTRYPOINT"))
+    assert entry == ["nr3d-sim"] and "nr3d-sim" in scripts()
+    cmd = exec_form(next(rest for word, rest in ins if word == "CMD"))
+    args = build_parser().parse_args(cmd)
+    assert args.command == "eval" and args.zenoh == "tcp/zenoh:7447"
+
+
+def test_compose_wires_router_service_and_arm(monkeypatch) -> None:
+    from nr3d_clients.sim.cli import build_parser
+
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    svc = compose["services"]
+    assert svc["zenoh"]["image"].startswith("eclipse/zenoh:")
+    assert "--no-multicast-scouting" in svc["zenoh"]["command"]
+    for name in ("serve", "arm"):
+        build = svc[name]["build"]
+        context = (DOCKER / build["context"]).resolve()
+        assert context == REPO and (context / build["dockerfile"]).is_file(), name
+    # the service reaches the router by its compose name, and its settings are valid
+    from nr3d_serve.settings import load_settings
+
+    for k, v in svc["serve"]["environment"].items():
+        monkeypatch.setenv(k, str(v))
+    s = load_settings()
+    assert s.zenoh_mode == "client" and s.zenoh_connect == ["tcp/zenoh:7447"] and s.zenoh_listen == []
+    # the arm waits for a healthy (= ready) service, and its command is a valid nr3d-sim eval
+    assert svc["arm"]["depends_on"]["serve"]["condition"] == "service_healthy"
+    args = build_parser().parse_args(svc["arm"]["command"])
+    assert args.command == "eval" and args.zenoh == "tcp/zenoh:7447"
