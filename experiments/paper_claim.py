@@ -454,7 +454,13 @@ def fmt(res: dict[str, Any] | None) -> str:
     return f"**{res['success_rate']:.2f}** ({res['successes']}/{res['episodes']}; {lo:.2f}–{hi:.2f})"
 
 
-def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) -> None:
+def plot(
+    root: Path,
+    results: dict[tuple[str, str], dict[str, Any]],
+    png: Path,
+    extra: Sequence[tuple[str, str]] = (),
+) -> None:
+    """Bars per task; ``extra``: more (key, label) series already merged into ``results``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -465,6 +471,7 @@ def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) 
               ("fused.int8", "NoReal3D (add), int8")) if any((t, k) in results for t in tasks)]  # fmt: skip
     abl = [a for a in ABLATIONS if any((t, a) in results for t in tasks)]
     series += [(a, VARIANTS[a].label) for a in abl]
+    series += [(k, lab) for k, lab in extra if any((t, k) in results for t in tasks)]
     fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     labelled: set[str] = set()
@@ -500,8 +507,66 @@ def plot(root: Path, results: dict[tuple[str, str], dict[str, Any]], png: Path) 
     os.replace(tmp, png)
 
 
-def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") -> None:
+def trained_steps(root: Path, task: str, variant: str) -> int | None:
+    p = root / "configs" / f"{task}_{variant}.json"
+    return json.loads(p.read_text()).get("train", {}).get("steps") if p.is_file() else None
+
+
+def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
+    """The same comparison from a second run tree trained for more steps (``--longer ROOT``)."""
+    tasks = [t for t in TASKS if (t, "fused") in results2 or (t, "2d") in results2]
+    lines = [
+        "## Longer training",
+        "",
+        f"The same recipe, data and seed, trained for more steps (`--root {rel(longer)} --steps N`),",
+        "fused and 2D-only alike; the recorded demonstrations are shared with the runs above.",
+        "",
+        "| task | steps | NoReal3D fp32 | 2D only fp32 | fused − 2D | validation loss fused / 2D |",
+        "|---|---|---|---|---|---|",
+    ]
+    for t in tasks:
+        f, b = results2.get((t, "fused")), results2.get((t, "2d"))
+        steps = trained_steps(longer, t, "fused") or trained_steps(longer, t, "2d")
+        diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
+        vf, vb = val_loss(longer, t, "fused"), val_loss(longer, t, "2d")
+        vls = " / ".join(f"{v[0]:.4f}" if v else "–" for v in (vf, vb))
+        lines.append(f"| {t} | {steps} | {fmt(f)} | {fmt(b)} | {diff} | {vls} |")
+    complete = [t for t in tasks if (t, "fused") in results2 and (t, "2d") in results2]
+    if complete:
+        mf = np.mean([results2[(t, "fused")]["success_rate"] for t in complete])
+        mb = np.mean([results2[(t, "2d")]["success_rate"] for t in complete])
+        lines.append(
+            f"| **mean** ({len(complete)} task{'s' if len(complete) > 1 else ''}) | | **{mf:.2f}** | **{mb:.2f}** | **{mf - mb:+.2f}** | |"
+        )
+    entries = Log(longer).entries
+    lines += ["", "| stage | task | variant | wall s | finished (UTC) |", "|---|---|---|---|---|"]
+    lines += [
+        f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |"
+        for e in entries
+    ]
+    cmds = []
+    for e in entries:
+        if e["stage"] == "train" and "config" in e:
+            cmds.append(f"# {e['command'].split('--config ')[1].split()[0]}: {json.dumps(e['config'])}")
+        cmds.append(e["command"])
+    lines += ["", "```", *cmds, "```", ""]
+    return lines
+
+
+def report(
+    root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "", longer: Path | None = None
+) -> None:
     results = load_results(root)
+    results2 = load_results(longer) if longer is not None else {}
+    extra: list[tuple[str, str]] = []
+    merged = dict(results)
+    for (t, k), r in sorted(results2.items(), key=lambda x: x[0][1] != "fused"):  # fused bars first
+        if k in ("fused", "2d"):
+            steps = trained_steps(longer, t, k)
+            merged[(t, f"longer:{k}")] = r
+            label = f"{'NoReal3D (add)' if k == 'fused' else '2D only'}, {steps} steps"
+            if (f"longer:{k}", label) not in extra:
+                extra.append((f"longer:{k}", label))
     order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "ship")
     entries = sorted(
         Log(root).entries,
@@ -512,7 +577,7 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
         ),
     )
     if results:
-        plot(root, results, png)
+        plot(root, merged, png, extra)
     lines = [
         "# Results: the paper's claim in simulation",
         "",
@@ -593,6 +658,8 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
                 f"| {t} | {k.removesuffix('.service')} | {r['successes']}/{r['episodes']} | {same} |"
             )
         lines.append("")
+    if results2:
+        lines += longer_section(root, longer, results2)
     if results:
         lines += [f"![success rates](img/{png.name})", ""]
     lines += [
@@ -617,9 +684,10 @@ def report(root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "") ->
         "",
         "## Machine and time",
         "",
-        f"{machine()}; shared with about seven other engineers' jobs while it ran (load average 5–10), so",
-        "the wall times below are upper bounds of what the stages cost on an idle machine; trainings of",
-        "different variants ran concurrently, one torch thread each.",
+        f"{machine()}. Shared while it ran: in the first session with about seven other engineers' jobs",
+        "(load average 5–10), in the second with this study's own trainings, two or three at once, paused",
+        "now and then for benchmarks. So the wall times below are upper bounds of what the stages cost on an",
+        "idle machine; every training used one torch thread.",
         "",
         "| stage | task | variant | wall s | finished (UTC) |",
         "|---|---|---|---|---|",
@@ -669,6 +737,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--stages", default=",".join(STAGES), help=f"comma-separated subset of {list(STAGES)} to run"
     )
     p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
+    p.add_argument(
+        "--longer",
+        type=Path,
+        default=None,
+        help="a second run tree (same recipe, more --steps) whose fused and 2D-only results join the report",
+    )
     p.add_argument("--doc", type=Path, default=REPO / "docs" / "results.md")
     p.add_argument("--png", type=Path, default=REPO / "docs" / "img" / "results.png")
     p.add_argument(
@@ -722,11 +796,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         eval_stage(root, task, v, recipe, True, log)
                 if "service" in stages and name == "fused" and recipe.service_episodes > 0:
                     service_stage(root, task, v, recipe, log)
-                report(root, recipe, args.doc, args.png, notes)
+                report(root, recipe, args.doc, args.png, notes, args.longer)
     if args.ship:
         task, _, variant = args.ship.partition(":")
         ship_stage(root, task, variant or "fused", args.default_model, recipe, log)
-    report(root, recipe, args.doc, args.png, notes)
+    report(root, recipe, args.doc, args.png, notes, args.longer)
     return 0
 
 
