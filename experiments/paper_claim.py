@@ -72,7 +72,8 @@ VARIANTS: dict[str, Variant] = {
         Variant("paper_range", "depth range (0, 1)", {"fusion": "add", "depth_range": [0.0, 1.0]}),
     )
 }
-STAGES = ("record", "train", "export", "eval", "service")
+STAGES = ("record", "train", "export", "eval", "service", "phases")
+DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
 ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range")
 
 
@@ -93,6 +94,7 @@ class Recipe:
     depth_pretrain_steps: int = 200
     demos: int = 50
     eval_episodes: int = 100
+    phase_episodes: int = 50
     service_episodes: int = 3
 
 
@@ -230,8 +232,38 @@ def export_stage(root: Path, task: str, v: Variant, int8: bool, log: Log) -> Pat
     return onnx
 
 
+# the object each task manipulates: "reached" and "lifted" in an episode are measured on it
+TASK_OBJECT = {"touch_cube": "cube", "stack_cube": "cube", "place_in_bin": "eraser"}
+REACH_DIST = 0.03  # m, tool point to the object's centre
+LIFT_HEIGHT = 0.02  # m above where the object started
+
+
+class Progress:
+    """How far an episode got before it ended: the object reached (tool within REACH_DIST or the gripper
+    touching it) and lifted (LIFT_HEIGHT above its start); the closest the tool came."""
+
+    def __init__(self, sim: Any, task_name: str) -> None:
+        from nr3d_clients.sim.tasks import GRIPPER_BODIES
+
+        self.sim, self.obj, self.gripper = sim, TASK_OBJECT[task_name], GRIPPER_BODIES
+        self.z0 = float(sim.object_pose(self.obj)[0][2])
+        self.reached = self.lifted = False
+        self.min_dist = math.inf
+
+    def update(self) -> None:
+        pos = self.sim.object_pose(self.obj)[0]
+        d = float(np.linalg.norm(self.sim.tool_position() - pos))
+        self.min_dist = min(self.min_dist, d)
+        self.reached = self.reached or d < REACH_DIST or self.sim.in_contact(self.gripper, [self.obj])
+        self.lifted = self.lifted or float(pos[2]) > self.z0 + LIFT_HEIGHT
+
+    def row(self) -> dict[str, Any]:
+        return {"reached": self.reached, "lifted": self.lifted, "min_dist_m": round(self.min_dist, 4)}
+
+
 def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) -> dict[str, Any]:
-    """One closed-loop episode in sim time; returns success, ticks, why it stopped.
+    """One closed-loop episode in sim time; returns success, ticks, why it stopped, and how far it got
+    (:class:`Progress`).
 
     Per 30 Hz tick: when at most half a chunk of planned actions is left, render the cameras, read the joints
     the motors reported over CAN and ask the policy; chunk step i is for tick t + i (the frame's own tick is
@@ -250,6 +282,7 @@ def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) ->
     plan: dict[int, np.ndarray] = {}
     requests = 0
     max_ticks = task.max_ticks(30)
+    progress = Progress(sim, task.name)
     try:
         for t in range(max_ticks):
             if sum(1 for k in plan if k >= t) <= 0.5 * chunk:
@@ -268,11 +301,13 @@ def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) ->
             for k in [k for k in plan if k < t]:
                 del plan[k]
             sim.step(dt)
+            progress.update()
             if task.success(sim):
-                return {"seed": seed, "success": True, "ticks": t + 1, "requests": requests}
+                return {"seed": seed, "success": True, "ticks": t + 1, "requests": requests, **progress.row()}
     except MotorError as e:  # the bridge stopped the arm (a limit tripped): a failed episode, with its reason
-        return {"seed": seed, "success": False, "ticks": t + 1, "requests": requests, "fault": str(e)}
-    return {"seed": seed, "success": False, "ticks": max_ticks, "requests": requests}
+        row = {"seed": seed, "success": False, "ticks": t + 1, "requests": requests, "fault": str(e)}
+        return {**row, **progress.row()}
+    return {"seed": seed, "success": False, "ticks": max_ticks, "requests": requests, **progress.row()}
 
 
 def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> dict[str, Any]:
@@ -305,6 +340,8 @@ def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> 
         policy.close()
     n_ok = sum(r["success"] for r in rows)
     return {
+        "reach_rate": sum(r["reached"] for r in rows) / episodes,
+        "lift_rate": sum(r["lifted"] for r in rows) / episodes,
         "task": task_name,
         "model": rel(model),
         "model_id": policy.spec.model_id,
@@ -335,6 +372,61 @@ def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, int8: bool, lo
     log.add("eval" + suffix, task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
     print(f"{task} {v.name}{suffix}: {res['successes']}/{res['episodes']} in {res['wall_s']} s", flush=True)
     return res
+
+
+def phases_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> dict[str, Any]:
+    """The first ``phase_episodes`` eval episodes again (same seeds), recording how far each got."""
+    out = root / "phases" / task / f"{v.name}.json"
+    if out.is_file():
+        old = json.loads(out.read_text())
+        if old["episodes"] >= recipe.phase_episodes:
+            return old
+    res = lockstep_eval(root / "onnx" / task / f"{v.name}.onnx", task, recipe.phase_episodes)
+    write_json(out, res)
+    cmd = (
+        f"python experiments/paper_claim.py --root {rel(root)} --stages phases --tasks {task} --variants {v.name}"
+        f" --phase-episodes {recipe.phase_episodes}"
+    )
+    log.add("phases", task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
+    print(
+        f"{task} {v.name} phases: reached {res['reach_rate']:.2f}, lifted {res['lift_rate']:.2f},"
+        f" success {res['success_rate']:.2f} over {res['episodes']}",
+        flush=True,
+    )
+    return res
+
+
+def load_phases(root: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    return {
+        (p.parent.name, p.stem): json.loads(p.read_text()) for p in sorted((root / "phases").glob("*/*.json"))
+    }
+
+
+def phases_section(trees: Sequence[tuple[Path, str]]) -> list[str]:
+    """Where the episodes fail: reached / lifted / succeeded per task and variant, for each run tree."""
+    rows = []
+    for root, label in trees:
+        for (t, v), r in sorted(load_phases(root).items(), key=lambda x: (TASKS.index(x[0][0]), x[0][1])):
+            n = r["episodes"]
+            rows.append(
+                f"| {t} | {VARIANTS[v].label} | {label} | {n} | {r['reach_rate']:.2f} | {r['lift_rate']:.2f} |"
+                f" {r['success_rate']:.2f} |"
+            )
+    if not rows:
+        return []
+    return [
+        "## Where the episodes fail",
+        "",
+        f"The first eval-split episodes again (same seeds), recording whether the tool came within"
+        f" {REACH_DIST * 100:.0f} cm of the",
+        f"manipulated object (or touched it) and whether the object rose {LIFT_HEIGHT * 100:.0f} cm above its start"
+        " (`--stages phases`).",
+        "",
+        "| task | variant | training | episodes | reached | lifted | success |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
 
 
 def service_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> dict[str, Any] | None:
@@ -567,7 +659,7 @@ def report(
             label = f"{'NoReal3D (add)' if k == 'fused' else '2D only'}, {steps} steps"
             if (f"longer:{k}", label) not in extra:
                 extra.append((f"longer:{k}", label))
-    order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "ship")
+    order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "phases", "ship")
     entries = sorted(
         Log(root).entries,
         key=lambda e: (
@@ -660,6 +752,10 @@ def report(
         lines.append("")
     if results2:
         lines += longer_section(root, longer, results2)
+    trees = [(root, f"{recipe.steps} steps")]
+    if longer is not None:
+        trees.append((longer, "longer"))
+    lines += phases_section(trees)
     if results:
         lines += [f"![success rates](img/{png.name})", ""]
     lines += [
@@ -730,11 +826,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=Recipe.batch_size)
     p.add_argument("--depth-pretrain-steps", type=int, default=Recipe.depth_pretrain_steps)
     p.add_argument("--eval-episodes", type=int, default=Recipe.eval_episodes)
+    p.add_argument(
+        "--phase-episodes", type=int, default=Recipe.phase_episodes, help="episodes of --stages phases"
+    )
     p.add_argument("--service-episodes", type=int, default=Recipe.service_episodes, help="0: skip")
     p.add_argument("--ship", metavar="TASK:VARIANT", default=None, help="copy that model to --default-model")
     p.add_argument("--default-model", type=Path, default=REPO / "nr3d_serve" / "models" / "default.onnx")
     p.add_argument(
-        "--stages", default=",".join(STAGES), help=f"comma-separated subset of {list(STAGES)} to run"
+        "--stages",
+        default=",".join(DEFAULT_STAGES),
+        help=f"comma-separated subset of {list(STAGES)} to run (default: all but phases)",
     )
     p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
     p.add_argument(
@@ -761,6 +862,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         batch_size=args.batch_size,
         depth_pretrain_steps=args.depth_pretrain_steps,
         eval_episodes=args.eval_episodes,
+        phase_episodes=args.phase_episodes,
         service_episodes=args.service_episodes,
     )
     root = args.root
@@ -796,6 +898,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         eval_stage(root, task, v, recipe, True, log)
                 if "service" in stages and name == "fused" and recipe.service_episodes > 0:
                     service_stage(root, task, v, recipe, log)
+                if "phases" in stages:
+                    phases_stage(root, task, v, recipe, log)
                 report(root, recipe, args.doc, args.png, notes, args.longer)
     if args.ship:
         task, _, variant = args.ship.partition(":")
