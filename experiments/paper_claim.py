@@ -3,7 +3,7 @@ the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed 
 
     python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 50 + 50 eps
     python experiments/paper_claim.py --tasks touch_cube,stack_cube,place_in_bin --int8 --ablations
-    python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from runs/
+    python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from the records
 
 Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
 
@@ -17,9 +17,12 @@ Stages, each skipped when its output exists (so an interrupted run resumes where
             eval-split seeds (positions never demonstrated)             -> ROOT/eval/<task>/<variant>[.int8].json
   service   a few episodes of one model through the real service (``nr3d-sim demo --model``: uvicorn + Zenoh,
             real time), to show the lockstep figures agree             -> ROOT/eval/<task>/<variant>.service.json
-  report    docs/results.md and docs/img/results.png from whatever exists under ROOT
+  report    docs/results.md and docs/img/results.png from the records
 
-Every command and the wall time of every stage are appended to ROOT/stages.json (the report lists them). The
+Every command and the wall time of every stage go to ROOT/stages/ (the report lists them). The small outputs
+(evaluations, phases, stage logs, configs, final losses) are copied after every stage to the records,
+``experiments/records/<ROOT name>/`` (``--records``), which are committed: the report is made from them alone,
+so it can be rewritten on a fresh checkout, while the data, checkpoints and models stay under ROOT. The
 lockstep evaluator runs the same Bridge -> python-can virtual bus -> SimMotorBank -> physics path as
 ``nr3d-sim record`` and merges overlapping chunks like the executor's default (``weighted``: 0.3 old + 0.7 new,
 next chunk requested when half of the current one is left), with zero inference latency.
@@ -33,6 +36,7 @@ import math
 import os
 import platform
 import shlex
+import shutil
 import subprocess
 import time
 from collections.abc import Sequence
@@ -127,6 +131,7 @@ class Log:
             "command": cmd,
             "wall_s": round(wall_s, 1),
             "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            "machine": machine(),
             **extra,
         }
         write_json(self.dir / f"{stage}__{task}__{variant}.json", entry)
@@ -151,6 +156,40 @@ def run_command(cmd: list[str], log_file: Path) -> float:
         tail = log_file.read_text(errors="replace")[-3000:]
         raise RuntimeError(f"{shlex.join(cmd)} exited with {rc} after {wall:.0f} s:\n{tail}")
     return wall
+
+
+def records_for(root: Path) -> Path:
+    """Where the committed records of run tree ``root`` live by default."""
+    return REPO / "experiments" / "records" / root.name
+
+
+def final_losses(log_file: Path) -> dict[str, float] | None:
+    """(validation, train) loss at the last logged step, from the trainer's lines ``step N: train X, validation Y``."""
+    if not log_file.is_file():
+        return None
+    last = [ln for ln in log_file.read_text().splitlines() if ln.startswith("step ") and "validation" in ln]
+    if not last:
+        return None
+    parts = last[-1].replace(",", "").replace(":", "").split()
+    return {"step": int(parts[1]), "validation": float(parts[-1]), "train": float(parts[3])}
+
+
+def archive(root: Path, records: Path) -> None:
+    """Copy the small outputs of ``root`` to ``records``: eval/, phases/, stages/, configs/ as they are, and
+    losses/<task>_<variant>.json from the log of every finished training."""
+    for sub in ("eval", "phases", "stages", "configs"):
+        for src in sorted((root / sub).glob("**/*.json")):
+            dst = records / src.relative_to(root)
+            if not dst.is_file() or dst.read_bytes() != src.read_bytes():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+                shutil.copyfile(src, tmp)
+                os.replace(tmp, dst)
+    for e in Log(root).entries:
+        if e["stage"] == "train":
+            losses = final_losses(root / "logs" / f"train_{e['task']}_{e['variant']}.log")
+            if losses is not None:
+                write_json(records / "losses" / f"{e['task']}_{e['variant']}.json", losses)
 
 
 def rel(p: Path) -> str:
@@ -406,7 +445,9 @@ def phases_section(trees: Sequence[tuple[Path, str]]) -> list[str]:
     """Where the episodes fail: reached / lifted / succeeded per task and variant, for each run tree."""
     rows = []
     for root, label in trees:
-        for (t, v), r in sorted(load_phases(root).items(), key=lambda x: (TASKS.index(x[0][0]), x[0][1])):
+        for (t, v), r in sorted(
+            load_phases(root).items(), key=lambda x: (TASKS.index(x[0][0]), list(VARIANTS).index(x[0][1]))
+        ):
             n = r["episodes"]
             rows.append(
                 f"| {t} | {VARIANTS[v].label} | {label} | {n} | {r['reach_rate']:.2f} | {r['lift_rate']:.2f} |"
@@ -443,6 +484,12 @@ def service_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -
     lines = [ln for ln in logf.read_text().splitlines() if ln.startswith("{")]
     res = json.loads(lines[-1])
     res["wall_s"] = round(wall, 1)
+    base = root / "eval" / task / f"{v.name}.json"
+    if (
+        base.is_file()
+    ):  # the lockstep outcome of the same seeds, kept beside it (the records keep no episodes)
+        rows = json.loads(base.read_text())["rows"][: res["episodes"]]
+        res["lockstep_same_seeds"] = f"{sum(x['success'] for x in rows)}/{len(rows)}"
     write_json(out, res)
     log.add("service", task, v.name, shlex.join(cmd), wall, success_rate=res["success_rate"])
     return res
@@ -527,16 +574,13 @@ def load_results(root: Path) -> dict[tuple[str, str], dict[str, Any]]:
     return out
 
 
-def val_loss(root: Path, task: str, variant: str) -> tuple[float, float] | None:
-    """(validation, train) loss at the last step, from the trainer's log lines ``step N: train X, validation Y``."""
-    p = root / "logs" / f"train_{task}_{variant}.log"
-    if not p.is_file() or Log(root).find("train", task, variant) is None:  # finished trainings only
+def val_loss(records: Path, task: str, variant: str) -> tuple[float, float] | None:
+    """(validation, train) loss at the last step of a finished training, from the records."""
+    p = records / "losses" / f"{task}_{variant}.json"
+    if not p.is_file():
         return None
-    last = [ln for ln in p.read_text().splitlines() if ln.startswith("step ") and "validation" in ln]
-    if not last:
-        return None
-    parts = last[-1].replace(",", "").split()
-    return float(parts[-1]), float(parts[3])
+    r = json.loads(p.read_text())
+    return r["validation"], r["train"]
 
 
 def fmt(res: dict[str, Any] | None) -> str:
@@ -604,13 +648,20 @@ def trained_steps(root: Path, task: str, variant: str) -> int | None:
     return json.loads(p.read_text()).get("train", {}).get("steps") if p.is_file() else None
 
 
+def tree_steps(records: Path) -> int | None:
+    """The training steps of a run tree (every variant of one tree shares them), from its configs."""
+    for p in sorted((records / "configs").glob("*.json")):
+        return json.loads(p.read_text()).get("train", {}).get("steps")
+    return None
+
+
 def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
     """The same comparison from a second run tree trained for more steps (``--longer ROOT``)."""
     tasks = [t for t in TASKS if (t, "fused") in results2 or (t, "2d") in results2]
     lines = [
         "## Longer training",
         "",
-        f"The same recipe, data and seed, trained for more steps (`--root {rel(longer)} --steps N`),",
+        f"The same recipe, data and seed, trained for more steps (records in `{rel(longer)}/`),",
         "fused and 2D-only alike; the recorded demonstrations are shared with the runs above.",
         "",
         "| task | steps | NoReal3D fp32 | 2D only fp32 | fused − 2D | validation loss fused / 2D |",
@@ -649,6 +700,11 @@ def report(
     root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "", longer: Path | None = None
 ) -> None:
     results = load_results(root)
+    if not results:
+        raise SystemExit(
+            f"paper_claim: no evaluation recorded in {rel(root)}/eval/: run the stages first "
+            f"(or pass --records); {rel(doc)} left as it is"
+        )
     results2 = load_results(longer) if longer is not None else {}
     extra: list[tuple[str, str]] = []
     merged = dict(results)
@@ -676,7 +732,9 @@ def report(
         "NoReal3D (2D backbone + pseudo-3D branch from predicted relative depth, addition fusion) against the",
         "2D-only baseline (`fusion=none`: no depth net, no 3D branch), trained with the same config, data, steps",
         "and seed, evaluated in closed loop on the simulated Koch arm at object positions never demonstrated",
-        "(the sim's eval split). Generated by `experiments/paper_claim.py` from `runs/paper_claim/`.",
+        "(the sim's eval split). Generated by `experiments/paper_claim.py` from its records in",
+        f"`{rel(root)}/` (evaluations, stage logs, configs, final losses; the data, checkpoints and models of the",
+        "runs stay in the run tree, `runs/paper_claim/`, which is not committed).",
         "",
         "## Success rates",
         "",
@@ -696,8 +754,14 @@ def report(
     if complete:
         mf = np.mean([results[(t, "fused")]["success_rate"] for t in complete])
         mb = np.mean([results[(t, "2d")]["success_rate"] for t in complete])
-        q8 = [results[(t, "fused.int8")]["success_rate"] for t in complete if (t, "fused.int8") in results]
-        mq = f"{np.mean(q8):.2f} ({len(q8)} task{'s' if len(q8) > 1 else ''})" if q8 else "–"
+        with8 = [t for t in complete if (t, "fused.int8") in results]
+        q8 = [results[(t, "fused.int8")]["success_rate"] for t in with8]
+        f8 = np.mean([results[(t, "fused")]["success_rate"] for t in with8]) if with8 else 0.0
+        mq = (
+            f"{np.mean(q8):.2f} ({len(q8)} task{'s' if len(q8) > 1 else ''}; fp32 {f8:.2f} on them)"
+            if q8
+            else "–"
+        )
         lines.append(
             f"| **mean** ({len(complete)} of {len(TASKS)} tasks) | **{mf:.2f}** | **{mb:.2f}** | {mq} |"
             f" **{mf - mb:+.2f}** |"
@@ -742,8 +806,8 @@ def report(
         ]
         for (t, k), r in svc:
             base = results.get((t, k.removesuffix(".service")))
-            same = "–"
-            if base is not None:
+            same = r.get("lockstep_same_seeds", "–")
+            if same == "–" and base is not None and base.get("rows"):
                 rows = base["rows"][: r["episodes"]]
                 same = f"{sum(x['success'] for x in rows)}/{len(rows)}"
             lines.append(
@@ -752,9 +816,9 @@ def report(
         lines.append("")
     if results2:
         lines += longer_section(root, longer, results2)
-    trees = [(root, f"{recipe.steps} steps")]
+    trees = [(root, f"{tree_steps(root) or recipe.steps} steps")]
     if longer is not None:
-        trees.append((longer, "longer"))
+        trees.append((longer, f"{tree_steps(longer) or '?'} steps"))
     lines += phases_section(trees)
     if results:
         lines += [f"![success rates](img/{png.name})", ""]
@@ -767,7 +831,8 @@ def report(
         f"  {recipe.steps} steps, batch {recipe.batch_size}, seed {recipe.seed}, AdamW lr 3e-4, warm-up 100 then "
         "cosine, grad clip 10;",
         "  10 % of the demonstration episodes held out for the validation loss. Every variant: the same config",
-        "  except the overrides named, the same data, steps and seed. The configs are in `runs/paper_claim/configs/`.",
+        "  except the overrides named, the same data, steps and seed. The configs are in",
+        f"  `{rel(root)}/configs/`.",
         f"- Data: {recipe.demos} successful scripted-expert demonstrations per task (train-split seeds), "
         "recorded through",
         "  the Bridge → CAN → simulated motors, RGB stored losslessly (PNG) with ground-truth depth.",
@@ -780,7 +845,8 @@ def report(
         "",
         "## Machine and time",
         "",
-        f"{machine()}. Shared while it ran: in the first session with about seven other engineers' jobs",
+        f"{'; '.join(dict.fromkeys(e.get('machine') or machine() for e in entries)) or machine()}."
+        " Shared while it ran: in the first session with about seven other engineers' jobs",
         "(load average 5–10), in the second with this study's own trainings, two or three at once, paused",
         "now and then for benchmarks. So the wall times below are upper bounds of what the stages cost on an",
         "idle machine; every training used one torch thread.",
@@ -839,10 +905,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
     p.add_argument(
+        "--no-report",
+        dest="report",
+        action="store_false",
+        help="run the stages and keep the records, but leave docs/results.md and the PNG as they are",
+    )
+    p.add_argument(
         "--longer",
         type=Path,
         default=None,
         help="a second run tree (same recipe, more --steps) whose fused and 2D-only results join the report",
+    )
+    p.add_argument(
+        "--records",
+        type=Path,
+        default=None,
+        help="where the committed small outputs go and the report reads from (default experiments/records/<ROOT name>)",
     )
     p.add_argument("--doc", type=Path, default=REPO / "docs" / "results.md")
     p.add_argument("--png", type=Path, default=REPO / "docs" / "img" / "results.png")
@@ -877,6 +955,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"paper_claim: unknown task/variant {bad}; tasks {list(TASKS)}, variants {list(VARIANTS)}")
         return 2
     log = Log(root)
+    records = args.records or records_for(root)
+    longer = records_for(args.longer) if args.longer is not None else None
     stages = {x.strip() for x in args.stages.split(",") if x.strip()}
     if not stages <= set(STAGES):
         print(f"paper_claim: unknown stages {sorted(stages - set(STAGES))}; expected {list(STAGES)}")
@@ -900,11 +980,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     service_stage(root, task, v, recipe, log)
                 if "phases" in stages:
                     phases_stage(root, task, v, recipe, log)
-                report(root, recipe, args.doc, args.png, notes, args.longer)
+                archive(root, records)
+                if args.report:
+                    report(records, recipe, args.doc, args.png, notes, longer)
     if args.ship:
         task, _, variant = args.ship.partition(":")
         ship_stage(root, task, variant or "fused", args.default_model, recipe, log)
-    report(root, recipe, args.doc, args.png, notes, args.longer)
+    archive(root, records)
+    if args.longer is not None and longer is not None:
+        archive(args.longer, longer)
+    if args.report or args.report_only:
+        report(records, recipe, args.doc, args.png, notes, longer)
     return 0
 
 

@@ -1,0 +1,84 @@
+"""experiments/paper_claim.py keeps its small outputs as committed records and writes docs/results.md from them
+alone, so the report survives a fresh checkout (the run tree with data, checkpoints and models is not kept)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def pc():
+    spec = importlib.util.spec_from_file_location("paper_claim", REPO / "experiments" / "paper_claim.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["paper_claim"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def fake_run_tree(pc, root: Path) -> None:
+    """A run tree as the stages leave it: eval results with episode rows, stage logs, a config, a train log."""
+    log = pc.Log(root)
+    for variant, wins in (("fused", [True, True, False, True]), ("2d", [True, False, False, False])):
+        rows = [
+            {"seed": 1_000_000 + i, "success": w, "reached": True, "lifted": w} for i, w in enumerate(wins)
+        ]
+        pc.write_json(
+            root / "eval" / "touch_cube" / f"{variant}.json",
+            {"episodes": 4, "successes": sum(wins), "success_rate": sum(wins) / 4, "rows": rows},
+        )
+        cfg = pc.variant_config("touch_cube", pc.VARIANTS[variant], pc.Recipe(steps=30))
+        pc.write_json(root / "configs" / f"touch_cube_{variant}.json", cfg)
+        (root / "logs").mkdir(parents=True, exist_ok=True)
+        (root / "logs" / f"train_touch_cube_{variant}.log").write_text(
+            "step 10: train 0.5000, validation 0.6000\nstep 30: train 0.2500, validation 0.3125\n"
+        )
+        cmd, _, _ = pc.train_command(root, "touch_cube", pc.VARIANTS[variant], pc.Recipe(steps=30))
+        log.add("train", "touch_cube", variant, " ".join(cmd), 12.5, config=cfg)
+        log.add("eval", "touch_cube", variant, f"python experiments/paper_claim.py ... {variant}", 3.0)
+
+
+def test_report_comes_from_the_records_alone(pc, tmp_path):
+    root, records = tmp_path / "runs" / "claim", tmp_path / "records" / "claim"
+    fake_run_tree(pc, root)
+    pc.archive(root, records)
+    assert json.loads((records / "losses" / "touch_cube_fused.json").read_text()) == {
+        "step": 30,
+        "validation": 0.3125,
+        "train": 0.25,
+    }
+    for p in [p for p in root.rglob("*") if p.is_file()]:  # the run tree is gone, as on a fresh checkout
+        p.unlink()
+    doc, png = tmp_path / "docs" / "results.md", tmp_path / "docs" / "img" / "results.png"
+    pc.report(records, pc.Recipe(steps=30), doc, png, notes="## Notes\n\nhand-written analysis")
+    text = doc.read_text()
+    assert "| touch_cube | **0.75** (3/4;" in text and "**0.25** (1/4;" in text and "| +0.50 |" in text
+    assert "| touch_cube | NoReal3D (add) | 0.3125 | 0.2500 |" in text
+    assert "ckpt/touch_cube/fused.pt --device cpu" in text and "hand-written analysis" in text
+    assert png.stat().st_size > 1000
+
+
+def test_report_refuses_empty_records_and_keeps_the_doc(pc, tmp_path):
+    doc = tmp_path / "results.md"
+    doc.write_text("measured figures\n")
+    with pytest.raises(SystemExit, match="no evaluation recorded"):
+        pc.report(tmp_path / "records" / "none", pc.Recipe(), doc, tmp_path / "r.png")
+    assert doc.read_text() == "measured figures\n"
+
+
+def test_service_record_keeps_its_lockstep_comparison(pc, tmp_path):
+    """The service section compares with the same seeds in lockstep; records without episode rows carry it."""
+    records = tmp_path / "records"
+    pc.write_json(records / "eval" / "touch_cube" / "fused.json", {"episodes": 100, "successes": 92,
+                  "success_rate": 0.92, "rows": None})  # fmt: skip
+    pc.write_json(records / "eval" / "touch_cube" / "fused.service.json", {"episodes": 5, "successes": 4,
+                  "success_rate": 0.8, "lockstep_same_seeds": "5/5"})  # fmt: skip
+    doc = tmp_path / "results.md"
+    pc.report(records, pc.Recipe(), doc, tmp_path / "r.png")
+    assert "| touch_cube | fused | 4/5 | 5/5 |" in doc.read_text()
