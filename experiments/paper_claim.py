@@ -74,11 +74,15 @@ VARIANTS: dict[str, Variant] = {
         Variant("self_attn", "fusion self-attn", {"fusion": "self_attn"}),
         Variant("implicit", "implicit intrinsics", {"fusion": "add", "intrinsics": "implicit"}),
         Variant("paper_range", "depth range (0, 1)", {"fusion": "add", "depth_range": [0.0, 1.0]}),
+        # the paper's monocular setting: one camera (front) of the same two-camera recordings
+        Variant("fused_front", "NoReal3D (add), front camera", {"fusion": "add", "cameras": ["front"]}),
+        Variant("2d_front", "2D only, front camera", {"fusion": "none", "cameras": ["front"]}, False),
     )
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
 ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range")
+ONE_CAMERA = ("fused_front", "2d_front")
 
 
 # Channel widths halved from the tiny preset (CNN 32-64-128-128 -> 16-32-64-64, depth U-Net 16-32-64 -> 8-16-32):
@@ -605,7 +609,7 @@ def plot(
     tasks = [t for t in TASKS if any(k[0] == t for k in results)]
     series = [(k, lab) for k, lab in (("fused", "NoReal3D (add), fp32"), ("2d", "2D only, fp32"),
               ("fused.int8", "NoReal3D (add), int8")) if any((t, k) in results for t in tasks)]  # fmt: skip
-    abl = [a for a in ABLATIONS if any((t, a) in results for t in tasks)]
+    abl = [a for a in (*ABLATIONS, *ONE_CAMERA) if any((t, a) in results for t in tasks)]
     series += [(a, VARIANTS[a].label) for a in abl]
     series += [(k, lab) for k, lab in extra if any((t, k) in results for t in tasks)]
     fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
@@ -789,6 +793,25 @@ def report(
                 if (t, a) in results:
                     sets = ", ".join(f"{k}={json.dumps(v)}" for k, v in VARIANTS[a].sets.items())
                     lines.append(f"| {t} | {VARIANTS[a].label} | {sets} | {fmt(results[(t, a)])} |")
+        lines.append("")
+    mono = [t for t in tasks if any((t, k) in results for k in ONE_CAMERA)]
+    if mono:
+        lines += [
+            "## One camera",
+            "",
+            "The paper's policies see one RGB image per camera and nothing else. With two fixed cameras (front and",
+            "top) a 2D policy can read the cube's position from where it appears in both views; with the front",
+            "camera alone it has to judge distance from one view, which is what the pseudo-3D branch is for.",
+            'Same recordings, recipe, steps and seed; the config names one camera (`cameras=["front"]`).',
+            "",
+            "| task | NoReal3D, front only | 2D only, front only | fused − 2D | validation loss fused / 2D |",
+            "|---|---|---|---|---|",
+        ]
+        for t in mono:
+            f, b = results.get((t, "fused_front")), results.get((t, "2d_front"))
+            diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
+            vls = " / ".join(f"{v[0]:.4f}" if v else "–" for v in (val_loss(root, t, k) for k in ONE_CAMERA))
+            lines.append(f"| {t} | {fmt(f)} | {fmt(b)} | {diff} | {vls} |")
         lines.append("")
     svc = sorted(
         ((k, r) for k, r in results.items() if k[1].endswith(".service")), key=lambda x: TASKS.index(x[0][0])

@@ -123,6 +123,23 @@ def test_overfits_writes_checkpoint_and_plot_then_resumes(dataset, tmp_path, cap
     assert "resuming from" in capsys.readouterr().err
 
 
+def test_a_config_may_train_on_a_subset_of_the_dataset_cameras(dataset, tmp_path):
+    """A one-camera policy from a two-camera recording: the config names the camera it wants."""
+    cfg_file = tmp_path / "front.json"
+    cfg_file.write_text(json.dumps({"base": "tiny", "policy": {"cameras": ["front"]}}))
+    out = tmp_path / "front.pt"
+    args = [str(dataset), "--config", str(cfg_file), "--out", str(out), "--steps", "2", "--quiet", *SET_ARGS]
+    assert main(args) == 0
+    ck = load_checkpoint(out)
+    assert ck.config.policy.cameras == ("front",)
+    b = BCDataset(LeRobotDataset(dataset), ck.config.policy, LeRobotDataset(dataset).intrinsics).batch(
+        torch.arange(2)
+    )
+    assert b["images"].shape[1] == 1  # one camera's frames, not both
+    with torch.no_grad():
+        assert ck.policy(b["images"], b["intrinsics"], b["state"]).shape[0] == 2
+
+
 def _small_cfg(**kw):
     over = {k: tuple(v) if isinstance(v, list) else v for k, v in SMALL.items()}
     return get_config("tiny", **{**over, **kw})

@@ -47,11 +47,13 @@ def dataset_intrinsics(ds: LeRobotDataset, fov_deg: float | None) -> tuple[dict[
 
 
 def check_cameras(cfg: PolicyConfig, ds: LeRobotDataset, config_given_cameras: bool) -> None:
-    """A config that names its cameras must match the dataset's (same names; order is the config's)."""
-    if config_given_cameras and sorted(cfg.cameras) != sorted(ds.cameras):
+    """A config that names its cameras must find each of them in the dataset: all of the dataset's cameras or a
+    subset of them (a one-camera policy from a two-camera recording); the order is the config's."""
+    missing = [c for c in cfg.cameras if c not in ds.cameras]
+    if config_given_cameras and missing:
         raise DatasetError(
-            f"config cameras {list(cfg.cameras)} do not match the dataset's cameras {list(ds.cameras)}"
-            f" ({str(ds.root)!r})"
+            f"config cameras {missing} are not among the dataset's cameras {list(ds.cameras)}"
+            f" ({str(ds.root)!r}): name some or all of those"
         )
 
 
