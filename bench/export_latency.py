@@ -52,7 +52,8 @@ STUDY: tuple[Int8Recipe, ...] = (
     Int8Recipe("qdq_cmg_pertensor_u8", quant_format="qdq", per_channel=False),
     Int8Recipe("qdq_all_ops_pc_u8", quant_format="qdq", op_types=None),
     Int8Recipe("qdq_cmg_pc_u8_no_preprocess", quant_format="qdq", preprocess=False),
-    DEFAULT_RECIPE,  # qop_cmg_pc_u8
+    DEFAULT_RECIPE,  # qop_cmg_pc_u8_rr: 7-bit weights
+    Int8Recipe("qop_cmg_pc_u8", reduce_range=False),  # full-range weights: saturates without VNNI
     Int8Recipe("qop_all_ops_pc_u8", op_types=None),
 )
 

@@ -7,12 +7,14 @@ depth net's output conv, whose disparity range is min-max normalised away and wo
 3-D branch's first conv on metric XYZ; attention softmax and normalisations are never quantised). ``bench/export_latency.py --int8-study`` times the
 recipes; the default below is the one that measured fastest with a small action error (docs/export.md):
 QOperator format (QLinearConv / QLinearMatMul, ~2x fp32 at resnet18_224; QDQ u8 was ~1.7x), Conv/MatMul/Gemm
-only, per-channel int8 weights, uint8 activations: int8 (s8s8) activations ran *slower* than fp32 on this CPU
-(AVX-512 VNNI, AMX). QDQ remains a recipe for GPU / TensorRT targets.
+only, per-channel 7-bit weights (exact on CPUs without VNNI, see ``Int8Recipe.reduce_range``), uint8 activations:
+int8 (s8s8) activations ran *slower* than fp32 on an AVX-512 VNNI + AMX CPU. QDQ remains a recipe for GPU /
+TensorRT targets.
 """
 
 from __future__ import annotations
 
+import platform
 import re
 import tempfile
 import time
@@ -47,11 +49,16 @@ SENSITIVE_PATTERNS: tuple[str, ...] = (r"/depth_net/out/", r"/backbone_3d/(conv1
 class Int8Recipe:
     """How to quantise: format, operator types, weight granularity and which nodes stay fp32."""
 
-    name: str = "qop_cmg_pc_u8"
+    name: str = "qop_cmg_pc_u8_rr"
     quant_format: str = "qoperator"  # "qoperator" (QLinearConv/QLinearMatMul; fastest on CPU) or "qdq"
     op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
     per_channel: bool = True
-    reduce_range: bool = False
+    # 7-bit weights. Without AVX-512 VNNI (AVX2, plain AVX-512BW), onnxruntime's u8s8 kernels add pairs of
+    # u8 x s8 products in int16 with saturation, so full-range weights can overflow and give wrong actions
+    # (measured: max action error 2.6 where the bound is 0.4, tests/export/test_onnx_export.py); with 7-bit
+    # weights a pair fits. VNNI CPUs are exact either way. The model may be served on another CPU than the
+    # one that exported it, so the default is the one that is right on every x86 CPU.
+    reduce_range: bool = True
     activation: str = "u8"  # "u8" (asymmetric uint8 activations: ORT's fast u8s8 kernels on x86) or "s8"
     exclude_first_conv: bool = False  # the first Conv of the graph (the RGB stem)
     exclude_patterns: tuple[str, ...] = SENSITIVE_PATTERNS  # node-name regexes kept fp32
@@ -167,6 +174,26 @@ def action_error(a: bytes, b: bytes, feeds: Sequence[Feeds], action_kinds: Seque
     }
 
 
+def cpu_int8_support() -> dict[str, Any]:
+    """The CPU the int8 figures were measured on, and whether it has the int8 dot-product instructions that make
+    onnxruntime's u8s8 kernels fast and exact (AVX-512 VNNI / AVX-VNNI, AMX)."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and name in ("", platform.machine(), platform.processor()):
+                name = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": name,
+        "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}),
+        "amx": "amx_int8" in flags,
+    }
+
+
 def quantize_for_export(
     fp32: bytes,
     calib: Sequence[Feeds],
@@ -192,6 +219,7 @@ def quantize_for_export(
         "int8_ms_p50": t_int8["p50"],
         "speedup_vs_fp32": t_fp32["p50"] / t_int8["p50"],
         "threads": threads,
+        **cpu_int8_support(),
     }
     log(
         f"int8 ({recipe.name}): action error vs fp32 max {err['max']:.3g} mean {err['mean']:.3g};"

@@ -216,8 +216,11 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
     assert fig["speedup_vs_fp32"] > 0 and fig["action_error_max"] == extra["int8"]["action_error_max"]
     ops = {n.op_type for n in onnx.load(str(int8)).graph.node}
     assert "QLinearConv" in ops and "QuantizeLinear" in ops  # the default recipe: QOperator, u8 activations
+    assert fig["recipe"]["reduce_range"] is True and isinstance(fig["vnni"], bool) and fig["cpu"]
     # stated bound for the tiny model on real (in-distribution) frames: int8 actions stay within 10% of the
-    # smallest action std (robot units) of fp32's (measured: about 4%)
+    # smallest action std (robot units) of fp32's (measured: about 4%). On a CPU without VNNI, full-range int8
+    # weights broke it (max error 2.6 against 0.4: u8s8 pair sums saturate in 16 bits); the default's 7-bit
+    # weights keep it on every x86 CPU.
     action_std = stats(6)["action"]["std"][:5].min().item()
     s32 = ort.InferenceSession(str(fp32))
     for feeds in dataset_feeds(dataset, spec8, 12):
