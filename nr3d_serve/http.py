@@ -64,6 +64,9 @@ class PolicyInfo(BaseModel):
     fps: float
     intrinsics_required: bool
     spec: dict[str, Any] = Field(description="the full PolicySpec (nr3d.spec metadata)")
+    warnings: list[str] = Field(
+        default_factory=list, description="what the service found wrong with the model here"
+    )
 
 
 class ActResponse(BaseModel):
@@ -184,6 +187,7 @@ async def policy_info(service: ReadyDep) -> PolicyInfo:
         fps=spec.fps,
         intrinsics_required=spec.intrinsics_required,
         spec=spec.to_dict(),
+        warnings=list(getattr(service.policy, "warnings", [])),
     )
 
 

@@ -14,6 +14,7 @@ diffusion heads (x_T of the DDIM sampler, drawn here from a seeded generator); o
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import struct
@@ -29,6 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from nr3d_serve.cpu import int8_saturation_warning
 from nr3d_serve.errors import CheckpointError, ConfigError, InputError, Nr3dError
 from nr3d_serve.protocol import EncodedImage, FrameMessage
 from nr3d_serve.spec import ActionChunk, Observation, PolicySpec, intrinsics_from_fov, scale_intrinsics
@@ -337,6 +339,13 @@ class OnnxPolicy:
         except Exception as e:
             raise CheckpointError(f"{self.path}: onnxruntime cannot load it: {e}") from e
         self.spec = read_spec(dict(self._sess.get_modelmeta().custom_metadata_map), self.path)
+        # a model with full-range int8 weights answers wrong actions on x86 CPUs without VNNI (docs/export.md)
+        self.warnings: list[str] = []
+        if next(iter(providers), None) == "CPUExecutionProvider":
+            w = int8_saturation_warning(self.spec.extra)
+            if w is not None:
+                self.warnings.append(f"{self.path}: {w}")
+                logging.getLogger("nr3d.runtime").warning("%s", self.warnings[-1])
         self._inputs = {i.name: i for i in self._sess.get_inputs()}
         self._check_graph()
         self.has_state = "state" in self._inputs

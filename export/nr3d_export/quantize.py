@@ -14,7 +14,6 @@ TensorRT targets.
 
 from __future__ import annotations
 
-import platform
 import re
 import tempfile
 import time
@@ -33,6 +32,7 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 
+from nr3d_serve.cpu import cpu_int8_support
 from nr3d_serve.errors import ExportError
 
 from .onnx_verify import Feeds, make_session
@@ -171,26 +171,6 @@ def action_error(a: bytes, b: bytes, feeds: Sequence[Feeds], action_kinds: Seque
         "max": float(cont.max()) if cont.size else 0.0,
         "mean": float(cont.mean()) if cont.size else 0.0,
         "binary_flip_rate": float(flips.mean()) if flips.size else 0.0,
-    }
-
-
-def cpu_int8_support() -> dict[str, Any]:
-    """The CPU the int8 figures were measured on, and whether it has the int8 dot-product instructions that make
-    onnxruntime's u8s8 kernels fast and exact (AVX-512 VNNI / AVX-VNNI, AMX)."""
-    name, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and name in ("", platform.machine(), platform.processor()):
-                name = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": name,
-        "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}),
-        "amx": "amx_int8" in flags,
     }
 
 

@@ -78,7 +78,7 @@ def test_health_ready_policy_docs(client: httpx.Client) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"ready": True, "model_loaded": True, "zenoh": None}
     p = client.get("/v1/policy").json()
-    assert p["model_id"] == "trunk" and p["head"] == "act" and p["chunk_size"] == 4
+    assert p["model_id"] == "trunk" and p["head"] == "act" and p["chunk_size"] == 4 and p["warnings"] == []
     assert [c["name"] for c in p["cameras"]] == list(CAMS) and p["cameras"][0]["height"] == 64
     assert len(p["state_names"]) == 6 and p["action_names"][-1] == "gripper.pos"
     assert client.get("/docs").status_code == 200

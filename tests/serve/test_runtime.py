@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import platform
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 from contract_model import build_contract_model, reference_actions
 from serve_helpers import png_claiming
 
+from nr3d_serve.cpu import cpu_int8_support, int8_saturation_warning
 from nr3d_serve.errors import CheckpointError, ConfigError, InputError
 from nr3d_serve.protocol import FrameMessage
 from nr3d_serve.runtime import OnnxPolicy, decode_image, encode_image, image_header_size
@@ -233,3 +235,35 @@ class OnnxPolicyCtx:
 
     def __exit__(self, *exc: object) -> None:
         self.pol.close()
+
+
+FULL_RANGE_INT8 = {"int8": {"recipe": {"name": "qop_cmg_pc_u8", "activation": "u8", "reduce_range": False}}}
+
+
+def test_full_range_int8_weights_warn_only_on_x86_cpus_without_vnni() -> None:
+    no_vnni = {"cpu": "AVX2 part", "vnni": False, "amx": False}
+    with_vnni = {"cpu": "VNNI part", "vnni": True, "amx": False}
+    on_x86 = platform.machine().lower() in ("x86_64", "amd64")
+    w = int8_saturation_warning(FULL_RANGE_INT8, no_vnni)
+    assert (w is not None) == on_x86
+    if on_x86:
+        assert "AVX2 part" in w and "qop_cmg_pc_u8" in w and "nr3d-export --int8" in w
+    assert int8_saturation_warning(FULL_RANGE_INT8, with_vnni) is None
+    seven_bit = {"int8": {"recipe": {**FULL_RANGE_INT8["int8"]["recipe"], "reduce_range": True}}}
+    assert int8_saturation_warning(seven_bit, no_vnni) is None  # the exporter's default
+    assert int8_saturation_warning({}, no_vnni) is None  # fp32 models
+
+
+def test_the_loaded_model_carries_the_warning_for_this_cpu(tmp_path: Path) -> None:
+    """On this machine's CPU: a full-range int8 model warns exactly when the CPU lacks VNNI."""
+    path = build_contract_model(tmp_path / "i8.onnx", **FULL_RANGE_INT8)
+    p = OnnxPolicy(path, threads=1)
+    try:
+        cpu = cpu_int8_support()
+        expect = platform.machine().lower() in ("x86_64", "amd64") and not (cpu["vnni"] or cpu["amx"])
+        assert bool(p.warnings) == expect, (cpu, p.warnings)
+    finally:
+        p.close()
+    p = OnnxPolicy(build_contract_model(tmp_path / "f32.onnx"), threads=1)
+    assert p.warnings == []
+    p.close()
