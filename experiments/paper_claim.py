@@ -104,6 +104,7 @@ class Recipe:
     eval_episodes: int = 100
     phase_episodes: int = 50
     service_episodes: int = 3
+    device: str = "cpu"  # nr3d-train --device: "auto" or "cuda" trains on a GPU where there is one
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -245,7 +246,7 @@ def train_command(root: Path, task: str, v: Variant, recipe: Recipe) -> tuple[li
     ckpt = root / "ckpt" / task / f"{v.name}.pt"
     cfg_file = root / "configs" / f"{task}_{v.name}.json"
     cmd = ["nr3d-train", rel(root / "data" / task), "--config", rel(cfg_file), "--out", rel(ckpt)]
-    cmd += ["--device", "cpu", "--quiet"]
+    cmd += ["--device", recipe.device, "--quiet"]
     return cmd, ckpt, cfg_file
 
 
@@ -919,6 +920,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--phase-episodes", type=int, default=Recipe.phase_episodes, help="episodes of --stages phases"
     )
     p.add_argument("--service-episodes", type=int, default=Recipe.service_episodes, help="0: skip")
+    p.add_argument(
+        "--device", default=Recipe.device, help="nr3d-train --device for the trainings (cpu, cuda, auto)"
+    )
     p.add_argument("--ship", metavar="TASK:VARIANT", default=None, help="copy that model to --default-model")
     p.add_argument("--default-model", type=Path, default=REPO / "nr3d_serve" / "models" / "default.onnx")
     p.add_argument(
@@ -965,6 +969,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         eval_episodes=args.eval_episodes,
         phase_episodes=args.phase_episodes,
         service_episodes=args.service_episodes,
+        device=args.device,
     )
     root = args.root
     root.mkdir(parents=True, exist_ok=True)
