@@ -660,6 +660,17 @@ def tree_steps(records: Path) -> int | None:
     return None
 
 
+def pair_cells(
+    results: dict[tuple[str, str], dict[str, Any]], records: Path, task: str, keys: Sequence[str]
+) -> str:
+    """Table cells comparing a fused and a 2D-only variant of one task: both rates, their difference and the
+    final validation losses."""
+    f, b = results.get((task, keys[0])), results.get((task, keys[1]))
+    diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
+    vls = " / ".join(f"{v[0]:.4f}" if v else "–" for v in (val_loss(records, task, k) for k in keys))
+    return f"{fmt(f)} | {fmt(b)} | {diff} | {vls} |"
+
+
 def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
     """The same comparison from a second run tree trained for more steps (``--longer ROOT``)."""
     tasks = [t for t in TASKS if (t, "fused") in results2 or (t, "2d") in results2]
@@ -673,12 +684,8 @@ def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dic
         "|---|---|---|---|---|---|",
     ]
     for t in tasks:
-        f, b = results2.get((t, "fused")), results2.get((t, "2d"))
         steps = trained_steps(longer, t, "fused") or trained_steps(longer, t, "2d")
-        diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
-        vf, vb = val_loss(longer, t, "fused"), val_loss(longer, t, "2d")
-        vls = " / ".join(f"{v[0]:.4f}" if v else "–" for v in (vf, vb))
-        lines.append(f"| {t} | {steps} | {fmt(f)} | {fmt(b)} | {diff} | {vls} |")
+        lines.append(f"| {t} | {steps} | {pair_cells(results2, longer, t, ('fused', '2d'))}")
     complete = [t for t in tasks if (t, "fused") in results2 and (t, "2d") in results2]
     if complete:
         mf = np.mean([results2[(t, "fused")]["success_rate"] for t in complete])
@@ -808,11 +815,7 @@ def report(
             "| task | NoReal3D, front only | 2D only, front only | fused − 2D | validation loss fused / 2D |",
             "|---|---|---|---|---|",
         ]
-        for t in mono:
-            f, b = results.get((t, "fused_front")), results.get((t, "2d_front"))
-            diff = f"{f['success_rate'] - b['success_rate']:+.2f}" if f and b else "–"
-            vls = " / ".join(f"{v[0]:.4f}" if v else "–" for v in (val_loss(root, t, k) for k in ONE_CAMERA))
-            lines.append(f"| {t} | {fmt(f)} | {fmt(b)} | {diff} | {vls} |")
+        lines += [f"| {t} | {pair_cells(results, root, t, ONE_CAMERA)}" for t in mono]
         lines.append("")
     svc = sorted(
         ((k, r) for k, r in results.items() if k[1].endswith(".service")), key=lambda x: TASKS.index(x[0][0])

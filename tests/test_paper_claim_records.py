@@ -25,7 +25,12 @@ def pc():
 def fake_run_tree(pc, root: Path) -> None:
     """A run tree as the stages leave it: eval results with episode rows, stage logs, a config, a train log."""
     log = pc.Log(root)
-    for variant, wins in (("fused", [True, True, False, True]), ("2d", [True, False, False, False])):
+    for variant, wins in (
+        ("fused", [True, True, False, True]),
+        ("2d", [True, False, False, False]),
+        ("fused_front", [True, True, True, True]),
+        ("2d_front", [False, True, True, True]),
+    ):
         rows = [
             {"seed": 1_000_000 + i, "success": w, "reached": True, "lifted": w} for i, w in enumerate(wins)
         ]
@@ -60,6 +65,8 @@ def test_report_comes_from_the_records_alone(pc, tmp_path):
     text = doc.read_text()
     assert "| touch_cube | **0.75** (3/4;" in text and "**0.25** (1/4;" in text and "| +0.50 |" in text
     assert "| touch_cube | NoReal3D (add) | 0.3125 | 0.2500 |" in text
+    one_camera = text.split("## One camera", 1)[1]
+    assert "| touch_cube | **1.00** (4/4;" in one_camera and "| +0.25 | 0.3125 / 0.3125 |" in one_camera
     assert "ckpt/touch_cube/fused.pt --device cpu" in text and "hand-written analysis" in text
     assert png.stat().st_size > 1000
 
