@@ -4,6 +4,7 @@ the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed 
     python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 50 + 50 eps
     python experiments/paper_claim.py --tasks touch_cube,stack_cube,place_in_bin --int8 --ablations
     python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from the records
+    python experiments/paper_claim.py --tasks stack_cube,place_in_bin --steps 20000 --device auto --jobs 4
 
 Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
 
@@ -38,6 +39,7 @@ import platform
 import shlex
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -937,6 +939,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--report-only", action="store_true", help="only rewrite docs/results.md and the PNG")
     p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="run the recordings, then one pipeline per task and variant, as this many child processes at once",
+    )
+    p.add_argument(
         "--no-report",
         dest="report",
         action="store_false",
@@ -965,7 +973,61 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def child_argv(argv: Sequence[str]) -> list[str]:
+    """``argv`` without what the parent keeps for itself (--jobs, --ablations, --ship and their values)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in ("--jobs", "--ship"):
+            skip = "=" not in a
+            continue
+        if name == "--ablations":
+            continue
+        out.append(a)
+    return out
+
+
+def run_jobs(argv: Sequence[str], root: Path, groups: Sequence[list[tuple[str, str, str]]], jobs: int) -> int:
+    """Run the stages as child processes of this script, ``jobs`` at a time: each group's (task, variant, stages)
+    runs after the previous group has finished (recordings first, then one pipeline per task and variant).
+    Children on the CPU get one BLAS/OpenMP thread each so that ``jobs`` of them share the cores."""
+    base = [sys.executable, str(Path(__file__).resolve()), *child_argv(argv), "--no-report"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    failed = []
+    for group in groups:
+        pending, running = list(group), []
+        while pending or running:
+            while pending and len(running) < jobs:
+                task, variant, stages = pending.pop(0)
+                logf = root / "logs" / f"job_{task}_{variant}_{stages.replace(',', '-')}.log"
+                logf.parent.mkdir(parents=True, exist_ok=True)
+                cmd = [*base, "--tasks", task, "--stages", stages] + (
+                    ["--variants", variant] if variant != "-" else []
+                )
+                f = open(logf, "w")  # noqa: SIM115 - closed when the child ends
+                print(f"[job] {task} {variant} {stages}: log {rel(logf)}", flush=True)
+                running.append(
+                    (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO, env=env), f, logf)
+                )
+            time.sleep(0.5)
+            for item in [r for r in running if r[0].poll() is not None]:
+                proc, f, logf = item
+                f.close()
+                running.remove(item)
+                if proc.returncode != 0:
+                    failed.append(rel(logf))
+                    print(f"[job] failed (exit {proc.returncode}): see {rel(logf)}", flush=True)
+    if failed:
+        print(f"paper_claim: {len(failed)} job(s) failed: {failed}", flush=True)
+        return 1
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     recipe = Recipe(
         steps=args.steps,
@@ -994,7 +1056,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not stages <= set(STAGES):
         print(f"paper_claim: unknown stages {sorted(stages - set(STAGES))}; expected {list(STAGES)}")
         return 2
-    if not args.report_only:
+    if args.jobs > 1 and not args.report_only:
+        later = ",".join(x for x in STAGES if x in stages and x != "record")
+        groups = [[(t, "-", "record") for t in tasks]] if "record" in stages else []
+        if later:
+            groups.append([(t, n, later) for t in tasks for n in variants])
+        if run_jobs(argv, root, groups, args.jobs) != 0:
+            return 1
+    elif not args.report_only:
         for task in tasks:
             if "record" in stages:
                 record_stage(root, task, recipe, log)

@@ -89,3 +89,18 @@ def test_service_record_keeps_its_lockstep_comparison(pc, tmp_path):
     doc = tmp_path / "results.md"
     pc.report(records, pc.Recipe(), doc, tmp_path / "r.png")
     assert "| touch_cube | fused | 4/5 | 5/5 |" in doc.read_text()
+
+
+def test_jobs_hand_children_their_own_task_and_variant(pc, tmp_path, capsys):
+    argv = ["--root", str(tmp_path / "r"), "--jobs", "3", "--ablations", "--ship=touch_cube:fused", "--int8"]
+    assert pc.child_argv(argv) == ["--root", str(tmp_path / "r"), "--int8"]
+    # two real child processes of the script; their evaluations fail (no models in this tree), and the parent
+    # says which and where their logs are, and exits non-zero
+    root = tmp_path / "r"
+    groups = [[("touch_cube", "fused", "eval"), ("touch_cube", "2d", "eval")]]
+    assert pc.run_jobs(["--root", str(root)], root, groups, jobs=2) == 1
+    out = capsys.readouterr().out
+    assert "2 job(s) failed" in out
+    for v in ("fused", "2d"):
+        log = (root / "logs" / f"job_touch_cube_{v}_eval.log").read_text()
+        assert f"onnx/touch_cube/{v}.onnx' does not exist" in log  # each child ran its own variant
