@@ -1,10 +1,11 @@
 """The paper's claim measured in simulation: NoReal3D (2D backbone + pseudo-3D branch, addition fusion) against
 the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed loop at unseen positions.
 
-    python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 50 + 50 eps
+    python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 100 eps each
     python experiments/paper_claim.py --tasks touch_cube,stack_cube,place_in_bin --int8 --ablations
     python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from the records
-    python experiments/paper_claim.py --tasks stack_cube,place_in_bin --steps 20000 --device auto --jobs 4
+    # longer trainings on a GPU, four pipelines at once:
+    python experiments/paper_claim.py --root runs/paper_claim_long --tasks stack_cube,place_in_bin --steps 20000 --device auto --jobs 4
 
 Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
 
