@@ -879,7 +879,7 @@ def report(
         + "; ".join(f"`{m}`" for m in dict.fromkeys(e.get("machine") or machine() for e in entries))
         + ". Shared while it ran: in the first session with about seven other engineers' jobs",
         "(load average 5–10), in the second with this study's own trainings, two or three at once, paused",
-        "now and then for benchmarks; in the third (the one-camera pair, on a slower CPU without VNNI) with",
+        "now and then for benchmarks; in the third (the one-camera pairs, on a slower CPU without VNNI) with",
         "other trainings and the test suite. So the wall times below are upper bounds of what the stages cost",
         "on an idle machine; every training used one torch thread.",
         "",
