@@ -101,7 +101,8 @@ class Recipe:
     config: str = "tiny"
     steps: int = 800
     batch_size: int = 16
-    seed: int = 0
+    seed: int = 0  # training
+    record_seed: int = 0  # the scripted demonstrations: every training seed learns from the same ones
     depth_pretrain_steps: int = 200
     demos: int = 50
     eval_episodes: int = 100
@@ -217,7 +218,7 @@ def record_stage(root: Path, task: str, recipe: Recipe, log: Log) -> Path:
         return out
     cmd = [
         "nr3d-sim", "record", "--task", task, "--episodes", str(recipe.demos), "--out", rel(out),
-        "--seed", str(recipe.seed), "--image-size", IMAGE_SIZE, "--cameras", CAMERAS, "--depth", "--png",
+        "--seed", str(recipe.record_seed), "--image-size", IMAGE_SIZE, "--cameras", CAMERAS, "--depth", "--png",
         "--quiet",
     ]  # fmt: skip
     wall = run_command(cmd, root / "logs" / f"record_{task}.log")
@@ -522,7 +523,7 @@ def ship_stage(root: Path, task: str, variant: str, dest: Path, recipe: Recipe, 
         "variant": variant,
         "label": v.label,
         "demonstrations": recipe.demos,
-        "dataset": f"nr3d-sim record (scripted expert, train-split seeds {recipe.seed}..), {IMAGE_SIZE}, {CAMERAS}",
+        "dataset": f"nr3d-sim record (scripted expert, train-split seeds {recipe.record_seed}..), {IMAGE_SIZE}, {CAMERAS}",
         "record_command": rec["command"] if rec else None,
         "train_command": tr["command"] if tr else None,
         "config": variant_config(task, v, recipe),
@@ -711,8 +712,43 @@ def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dic
     return lines
 
 
+def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
+    """Fused vs 2D-only again with other training seeds (``--seed-tree ROOT``: same data, recipe and eval)."""
+    rows = []
+    base = load_results(root)
+    for tree in (root, *trees):
+        res = base if tree == root else load_results(tree)
+        for t in TASKS:
+            if (
+                (t, "fused") in res
+                and (t, "2d") in res
+                and any((t, "fused") in load_results(x) for x in trees)
+            ):
+                seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
+                rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
+    if not rows:
+        return []
+    return [
+        "## Other training seeds",
+        "",
+        "The same comparison with another training seed (initialisation, batch order, augmentation): the",
+        "same recordings, recipe and evaluation seeds; only `train.seed` differs.",
+        "",
+        "| task | training seed | NoReal3D fp32 | 2D only fp32 | fused − 2D | validation loss fused / 2D |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
 def report(
-    root: Path, recipe: Recipe, doc: Path, png: Path, notes: str = "", longer: Path | None = None
+    root: Path,
+    recipe: Recipe,
+    doc: Path,
+    png: Path,
+    notes: str = "",
+    longer: Path | None = None,
+    seed_trees: Sequence[Path] = (),
 ) -> None:
     results = load_results(root)
     if not results:
@@ -846,6 +882,7 @@ def report(
         lines.append("")
     if results2:
         lines += longer_section(root, longer, results2)
+    lines += seeds_section(root, seed_trees)
     trees = [(root, f"{tree_steps(root) or recipe.steps} steps")]
     if longer is not None:
         trees.append((longer, f"{tree_steps(longer) or '?'} steps"))
@@ -921,6 +958,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablations", action="store_true", help="also the ablation variants")
     p.add_argument("--int8", action="store_true", help="also export and evaluate int8 of the fused model")
     p.add_argument("--steps", type=int, default=Recipe.steps)
+    p.add_argument("--seed", type=int, default=Recipe.seed, help="training seed (recordings use their own)")
     p.add_argument("--batch-size", type=int, default=Recipe.batch_size)
     p.add_argument("--depth-pretrain-steps", type=int, default=Recipe.depth_pretrain_steps)
     p.add_argument("--eval-episodes", type=int, default=Recipe.eval_episodes)
@@ -956,6 +994,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="a second run tree (same recipe, more --steps) whose fused and 2D-only results join the report",
+    )
+    p.add_argument(
+        "--seed-tree",
+        type=Path,
+        action="append",
+        default=[],
+        help="a run tree trained with another --seed (same data); its fused and 2D-only results join the report",
     )
     p.add_argument(
         "--records",
@@ -1032,6 +1077,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     recipe = Recipe(
         steps=args.steps,
+        seed=args.seed,
         batch_size=args.batch_size,
         depth_pretrain_steps=args.depth_pretrain_steps,
         eval_episodes=args.eval_episodes,
@@ -1053,6 +1099,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log = Log(root)
     records = args.records or records_for(root)
     longer = records_for(args.longer) if args.longer is not None else None
+    seed_trees = [records_for(t) for t in args.seed_tree]
     stages = {x.strip() for x in args.stages.split(",") if x.strip()}
     if not stages <= set(STAGES):
         print(f"paper_claim: unknown stages {sorted(stages - set(STAGES))}; expected {list(STAGES)}")
@@ -1085,15 +1132,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     phases_stage(root, task, v, recipe, log)
                 archive(root, records)
                 if args.report:
-                    report(records, recipe, args.doc, args.png, notes, longer)
+                    report(records, recipe, args.doc, args.png, notes, longer, seed_trees)
     if args.ship:
         task, _, variant = args.ship.partition(":")
         ship_stage(root, task, variant or "fused", args.default_model, recipe, log)
     archive(root, records)
     if args.longer is not None and longer is not None:
         archive(args.longer, longer)
+    for tree, rec in zip(args.seed_tree, seed_trees, strict=True):
+        archive(tree, rec)
     if args.report or args.report_only:
-        report(records, recipe, args.doc, args.png, notes, longer)
+        report(records, recipe, args.doc, args.png, notes, longer, seed_trees)
     return 0
 
 

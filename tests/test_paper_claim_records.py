@@ -104,3 +104,21 @@ def test_jobs_hand_children_their_own_task_and_variant(pc, tmp_path, capsys):
     for v in ("fused", "2d"):
         log = (root / "logs" / f"job_touch_cube_{v}_eval.log").read_text()
         assert f"onnx/touch_cube/{v}.onnx' does not exist" in log  # each child ran its own variant
+
+
+def test_another_training_seed_joins_the_report(pc, tmp_path):
+    """--seed-tree: the same comparison trained with another seed is listed beside seed 0."""
+    trees = {}
+    for seed, (f, b) in ((0, (3, 1)), (1, (1, 2))):
+        rec = tmp_path / f"records_{seed}"
+        for variant, k in (("fused", f), ("2d", b)):
+            pc.write_json(rec / "eval" / "place_in_bin" / f"{variant}.json",
+                          {"episodes": 4, "successes": k, "success_rate": k / 4, "rows": None})  # fmt: skip
+            cfg = pc.variant_config("place_in_bin", pc.VARIANTS[variant], pc.Recipe(seed=seed))
+            pc.write_json(rec / "configs" / f"place_in_bin_{variant}.json", cfg)
+        trees[seed] = rec
+    doc = tmp_path / "results.md"
+    pc.report(trees[0], pc.Recipe(), doc, tmp_path / "r.png", seed_trees=[trees[1]])
+    section = doc.read_text().split("## Other training seeds", 1)[1].split("\n## ", 1)[0]
+    assert "| place_in_bin | 0 | **0.75** (3/4;" in section and "| +0.50 |" in section
+    assert "| place_in_bin | 1 | **0.25** (1/4;" in section and "| -0.25 |" in section
