@@ -1000,7 +1000,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         action="append",
         default=[],
-        help="a run tree trained with another --seed (same data); its fused and 2D-only results join the report",
+        help="a run tree trained with another --seed (same data) whose fused and 2D-only results join the report"
+        " (default: the records named <records>_seed*)",
     )
     p.add_argument(
         "--records",
@@ -1099,7 +1100,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     log = Log(root)
     records = args.records or records_for(root)
     longer = records_for(args.longer) if args.longer is not None else None
-    seed_trees = [records_for(t) for t in args.seed_tree]
+    seed_trees = [records_for(t) for t in args.seed_tree] or sorted(
+        records.parent.glob(f"{records.name}_seed*")
+    )  # the seed trees recorded beside this one
     stages = {x.strip() for x in args.stages.split(",") if x.strip()}
     if not stages <= set(STAGES):
         print(f"paper_claim: unknown stages {sorted(stages - set(STAGES))}; expected {list(STAGES)}")
@@ -1139,8 +1142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     archive(root, records)
     if args.longer is not None and longer is not None:
         archive(args.longer, longer)
-    for tree, rec in zip(args.seed_tree, seed_trees, strict=True):
-        archive(tree, rec)
+    for tree in args.seed_tree:
+        archive(tree, records_for(tree))
     if args.report or args.report_only:
         report(records, recipe, args.doc, args.png, notes, longer, seed_trees)
     return 0
