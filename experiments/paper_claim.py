@@ -414,7 +414,7 @@ def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, int8: bool, lo
     res = lockstep_eval(model, task, recipe.eval_episodes)
     write_json(out, res)
     cmd = (
-        f"python experiments/paper_claim.py --stages eval --tasks {task} --variants {v.name}"
+        f"python experiments/paper_claim.py --root {rel(root)} --stages eval --tasks {task} --variants {v.name}"
         f"{' --int8' if int8 else ''} --eval-episodes {recipe.eval_episodes}"
     )
     log.add("eval" + suffix, task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
@@ -698,18 +698,29 @@ def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dic
             f"| **mean** ({len(complete)} task{'s' if len(complete) > 1 else ''}) | | **{mf:.2f}** | **{mb:.2f}** | **{mf - mb:+.2f}** | |"
         )
     entries = Log(longer).entries
-    lines += ["", "| stage | task | variant | wall s | finished (UTC) |", "|---|---|---|---|---|"]
-    lines += [
-        f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |"
-        for e in entries
+    return [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
+
+
+def stage_table(entries: Sequence[dict[str, Any]]) -> list[str]:
+    """The stages of a run tree: wall seconds and when each finished."""
+    return [
+        "| stage | task | variant | wall s | finished (UTC) |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |"
+            for e in entries
+        ),
     ]
+
+
+def command_block(entries: Sequence[dict[str, Any]]) -> list[str]:
+    """The command of every stage, each training preceded by its config file's contents."""
     cmds = []
     for e in entries:
         if e["stage"] == "train" and "config" in e:
             cmds.append(f"# {e['command'].split('--config ')[1].split()[0]}: {json.dumps(e['config'])}")
         cmds.append(e["command"])
-    lines += ["", "```", *cmds, "```", ""]
-    return lines
+    return ["```", *cmds, "```"]
 
 
 def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
@@ -738,6 +749,11 @@ def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
         "|---|---|---|---|---|---|",
         *rows,
         "",
+        *(
+            x
+            for tree in trees
+            for x in (*stage_table(Log(tree).entries), "", *command_block(Log(tree).entries), "")
+        ),
     ]
 
 
@@ -920,24 +936,15 @@ def report(
         "other trainings and the test suite. So the wall times below are upper bounds of what the stages cost",
         "on an idle machine; every training used one torch thread.",
         "",
-        "| stage | task | variant | wall s | finished (UTC) |",
-        "|---|---|---|---|---|",
-    ]
-    for e in entries:
-        lines.append(f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |")
-    lines += [
+        *stage_table(entries),
         "",
         "## Commands",
         "",
         "Every number above, reproduced stage by stage (each skips when its output exists):",
         "",
+        *command_block(entries),
+        "",
     ]
-    cmds = []
-    for e in entries:
-        if e["stage"] == "train" and "config" in e:
-            cmds.append(f"# {e['command'].split('--config ')[1].split()[0]}: {json.dumps(e['config'])}")
-        cmds.append(e["command"])
-    lines += ["```", *cmds, "```", ""]
     if notes:
         lines += [notes.rstrip(), ""]
     doc.parent.mkdir(parents=True, exist_ok=True)
