@@ -494,9 +494,8 @@ def service_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -
     res = json.loads(lines[-1])
     res["wall_s"] = round(wall, 1)
     base = root / "eval" / task / f"{v.name}.json"
-    if (
-        base.is_file()
-    ):  # the lockstep outcome of the same seeds, kept beside it (the records keep no episodes)
+    # the lockstep outcome of the same seeds, kept beside it (rebuilt records carry no episode rows)
+    if base.is_file():
         rows = json.loads(base.read_text())["rows"][: res["episodes"]]
         res["lockstep_same_seeds"] = f"{sum(x['success'] for x in rows)}/{len(rows)}"
     write_json(out, res)
@@ -725,18 +724,13 @@ def command_block(entries: Sequence[dict[str, Any]]) -> list[str]:
 
 def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
     """Fused vs 2D-only again with other training seeds (``--seed-tree ROOT``: same data, recipe and eval)."""
+    results = {tree: load_results(tree) for tree in (root, *trees)}  # each tree's records read once
+    reseeded = {t for tree in trees for (t, k) in results[tree] if k == "fused"}
     rows = []
-    base = load_results(root)
-    for tree in (root, *trees):
-        res = base if tree == root else load_results(tree)
-        for t in TASKS:
-            if (
-                (t, "fused") in res
-                and (t, "2d") in res
-                and any((t, "fused") in load_results(x) for x in trees)
-            ):
-                seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
-                rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
+    for tree, res in results.items():
+        for t in [t for t in TASKS if t in reseeded and (t, "fused") in res and (t, "2d") in res]:
+            seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
+            rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
     if not rows:
         return []
     return [
@@ -1147,8 +1141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         task, _, variant = args.ship.partition(":")
         ship_stage(root, task, variant or "fused", args.default_model, recipe, log)
     archive(root, records)
-    if args.longer is not None and longer is not None:
-        archive(args.longer, longer)
+    if args.longer is not None:
+        archive(args.longer, records_for(args.longer))
     for tree in args.seed_tree:
         archive(tree, records_for(tree))
     if args.report or args.report_only:
