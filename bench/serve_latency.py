@@ -25,6 +25,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,7 @@ def scene(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def frame_for(spec: PolicySpec, quality: int = 90):
+def frame_for(spec: PolicySpec, quality: int = 90) -> tuple[Callable[[str, int], FrameMessage], int]:
     rng = np.random.default_rng(0)
     ims, k = [], {}
     for c in spec.cameras:
@@ -146,7 +147,9 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
-def timed(pol, make, robot: str, n: int, seq0: int = 0) -> tuple[list[float], list[float], list[dict]]:
+def timed(
+    pol: ZenohPolicy | HttpPolicy, make: Callable[[str, int], FrameMessage], robot: str, n: int, seq0: int = 0
+) -> tuple[list[float], list[float], list[dict]]:
     """n sequential requests: (end-to-end ms, server inference ms, server timing dicts)."""
     e2e, inf, timings = [], [], []
     for i in range(n):

@@ -120,7 +120,7 @@ class Bridge:
         bus_or_config: can.BusABC | BridgeConfig,
         config: BridgeConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
-    ):
+    ) -> None:
         if isinstance(bus_or_config, BridgeConfig):
             if config is not None and config != bus_or_config:
                 raise ConfigError(
@@ -513,7 +513,7 @@ def zenoh_config(
 class BridgeNode:
     """Connects a started :class:`Bridge` to Zenoh: targets and e-stops in, measured state out."""
 
-    def __init__(self, bridge: Bridge, session: Any, robot_id: str):
+    def __init__(self, bridge: Bridge, session: Any, robot_id: str) -> None:
         self.bridge = bridge
         self.robot_id = robot_id
         self.key = f"nr3d/{robot_id}"

@@ -20,7 +20,7 @@ import hashlib
 import sys
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -210,7 +210,9 @@ def _check_io(model: onnx.ModelProto, spec: PolicySpec, h: int, w: int) -> None:
 # --- torch reference for parity -------------------------------------------------------------------------------------
 
 
-def _torch_reference(policy: torch.nn.Module, spec: PolicySpec):
+def _torch_reference(
+    policy: torch.nn.Module, spec: PolicySpec
+) -> Callable[[Feeds], tuple[np.ndarray, np.ndarray | None]]:
     """feeds -> (actions, actions with binary dims as probabilities or None) from the torch model; diffusion
     runs the model's own sampler (``forward`` with the same ``noise``)."""
     has_binary = "binary" in spec.action_kinds
@@ -310,7 +312,7 @@ def export_policy(
     config: dict[str, Any] | None = None,
     options: ExportOptions | None = None,
     extra: dict[str, Any] | None = None,
-    log=print,
+    log: Callable[..., object] = print,
 ) -> ExportResult:
     """Export, verify and write ``policy`` (an eval-mode Nr3dPolicy) to ``out_path``; see the module docstring."""
     opts = options or ExportOptions()
@@ -425,7 +427,7 @@ def export_checkpoint(
     out_path: str | Path | None = None,
     options: ExportOptions | None = None,
     *,
-    log=print,
+    log: Callable[..., object] = print,
 ) -> ExportResult:
     """Load ``ckpt_path`` (a checkpoint from nr3d-train), export it to ``out_path`` (default: beside it, .onnx)."""
     from .checkpoint import load_checkpoint

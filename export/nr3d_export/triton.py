@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import onnx
@@ -32,7 +33,7 @@ _TRITON_TYPES = {
 }
 
 
-def _tensor_entries(values, kind: str) -> str:
+def _tensor_entries(values: Sequence[onnx.ValueInfoProto], kind: str) -> str:
     parts = []
     for vi in values:
         tt = vi.type.tensor_type

@@ -29,11 +29,16 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nr3d_export.fileio import atomic_write
 from nr3d_serve.errors import ConfigError, InputError, Nr3dError
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 CLOUD_NAMES: tuple[str, ...] = ("naive", "noreal3d_paper", "noreal3d_default")
 METRIC_KEYS: tuple[str, ...] = (
@@ -291,7 +296,14 @@ def _write_bytes(path: Path, blob: bytes) -> None:
     atomic_write(path, write)
 
 
-def _side_view(ax, pts: np.ndarray, col: np.ndarray, ref: np.ndarray | None, lims, title: str) -> None:
+def _side_view(
+    ax: Axes,
+    pts: np.ndarray,
+    col: np.ndarray,
+    ref: np.ndarray | None,
+    lims: tuple[tuple[float, float], tuple[float, float]],
+    title: str,
+) -> None:
     # side view: depth z to the right, height -y up (camera y points down the image)
     if ref is not None:
         ax.scatter(ref[:, 2], -ref[:, 1], s=1.0, c="0.85", linewidths=0, rasterized=True)
@@ -304,7 +316,7 @@ def _side_view(ax, pts: np.ndarray, col: np.ndarray, ref: np.ndarray | None, lim
     ax.tick_params(labelsize=7)
 
 
-def clouds_figure(clouds: Clouds, aligned: dict[str, np.ndarray], labels: dict[str, str]):
+def clouds_figure(clouds: Clouds, aligned: dict[str, np.ndarray], labels: dict[str, str]) -> Figure:
     """RGB image + gt + every aligned pseudo cloud from the side (grey: gt under each)."""
     import matplotlib
 
@@ -331,7 +343,7 @@ def clouds_figure(clouds: Clouds, aligned: dict[str, np.ndarray], labels: dict[s
 
 def errors_figure(
     err_maps: dict[str, np.ndarray], labels: dict[str, str], sweep: list[dict[str, float]], scale: float
-):
+) -> Figure:
     """Per-pixel point error after the similarity alignment, and RMS error against the shift t (both alignments)."""
     import matplotlib
 
@@ -358,7 +370,7 @@ def errors_figure(
     return fig
 
 
-def _write_figure(path: Path, fig) -> None:
+def _write_figure(path: Path, fig: Figure) -> None:
     import matplotlib.pyplot as plt
 
     try:

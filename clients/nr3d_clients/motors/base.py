@@ -148,7 +148,7 @@ class MotorBus:
     that does not parse is counted in ``bad_replies`` (a look-alike protocol must not pass silently).
     """
 
-    def __init__(self, bus: can.BusABC, motors: Sequence[MotorSpec]):
+    def __init__(self, bus: can.BusABC, motors: Sequence[MotorSpec]) -> None:
         names = [m.name for m in motors]
         if not motors or len(set(names)) != len(names):
             raise ConfigError(f"motor names must be unique and non-empty, got {names}")

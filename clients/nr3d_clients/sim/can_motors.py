@@ -80,7 +80,7 @@ class _Motor:
 class SimMotorBank:
     """A bank of simulated Damiao motors answering on ``bus``; ``clock`` returns sim time in seconds."""
 
-    def __init__(self, bus: can.BusABC, motors: Sequence[SimMotorConfig], clock: Callable[[], float]):
+    def __init__(self, bus: can.BusABC, motors: Sequence[SimMotorConfig], clock: Callable[[], float]) -> None:
         names = [m.name for m in motors]
         if not motors or len(set(names)) != len(names) or len({m.can_id for m in motors}) != len(motors):
             raise ConfigError(
@@ -259,7 +259,9 @@ class InertiaPlant:
     Its :meth:`clock` is the bank's clock. Semi-implicit Euler at ``dt``: stable for kp/I up to ~(1/dt)².
     """
 
-    def __init__(self, q0: np.ndarray, inertia: float = 2e-3, damping: float = 0.01, dt: float = 0.002):
+    def __init__(
+        self, q0: np.ndarray, inertia: float = 2e-3, damping: float = 0.01, dt: float = 0.002
+    ) -> None:
         self.q = np.asarray(q0, dtype=np.float64).copy()  # (n_motors,)
         self.qd = np.zeros_like(self.q)
         self.inertia, self.damping, self.dt = inertia, damping, dt

@@ -18,7 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -155,7 +155,11 @@ class PDDrive:
         pass
 
 
-def run_expert_episode(sim: KochSim, drive: CanDrive | PDDrive, frame_cb=None) -> bool:
+def run_expert_episode(
+    sim: KochSim,
+    drive: CanDrive | PDDrive,
+    frame_cb: Callable[[np.ndarray, np.ndarray], object] | None = None,
+) -> bool:
     """One scripted episode from the current reset state; ``frame_cb(state, action)`` is called every tick
     before the physics advances. Returns whether the task succeeded."""
     task = get_task(sim.task_name)

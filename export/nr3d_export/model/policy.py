@@ -340,7 +340,15 @@ class Nr3dPolicy(nn.Module):
         w = valid * dims  # (B, T, A)
         return (err * w).sum() / w.sum().clamp(min=1.0)
 
-    def _act_loss(self, images, intr, state, target, valid, is_pad) -> tuple[torch.Tensor, dict[str, float]]:
+    def _act_loss(
+        self,
+        images: torch.Tensor,
+        intr: torch.Tensor | None,
+        state: torch.Tensor | None,
+        target: torch.Tensor,
+        valid: torch.Tensor,
+        is_pad: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         f = self.encode_images(images, intr)
         s = self.normalize_state(state)
         b = target.shape[0]
@@ -365,7 +373,14 @@ class Nr3dPolicy(nn.Module):
             terms["bce_binary"] = bce
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
-    def _diffusion_loss(self, images, intr, state, target, valid) -> tuple[torch.Tensor, dict[str, float]]:
+    def _diffusion_loss(
+        self,
+        images: torch.Tensor,
+        intr: torch.Tensor | None,
+        state: torch.Tensor | None,
+        target: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         cond = self.encode_obs(images, intr, state)
         b = target.shape[0]
         noise = torch.randn_like(target)
