@@ -26,6 +26,22 @@ from nr3d_serve.zenoh_node import ZenohNode
 log = logging.getLogger("nr3d.serve")
 
 
+class AnsweredActFilter(logging.Filter):
+    """Drops uvicorn's access-log records of answered ``POST /v1/act`` requests (status below 400).
+
+    uvicorn logs ``'%s - "%s %s HTTP/%s" %d'`` with args (client, method, path, http version, status). A robot
+    posts 30 frames a second: one line each drowns every other line and, formatted and written, costs about
+    1 ms a request (measured on 2 cores: HTTP overhead 7.65 -> 6.65 ms p50 without them). Refusals still
+    appear, and ``nr3d_requests_total`` counts every request.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        a = record.args
+        if isinstance(a, tuple) and len(a) == 5 and a[1] == "POST" and str(a[2]).split("?")[0] == "/v1/act":
+            return not (isinstance(a[4], int) and a[4] < 400)
+        return True
+
+
 @dataclass
 class Service:
     """What the routes need: read-only after start-up."""
@@ -57,6 +73,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         m.model_loaded.set(1)
         log.info("policy %s loaded from %s", service.policy.spec.model_id, service.policy.path)
         app.state.service = service
+        access = logging.getLogger("uvicorn.access")
+        quiet = None if s.access_log_act else AnsweredActFilter()
+        if quiet is not None:
+            access.addFilter(quiet)
         try:
             if s.zenoh_enabled:
                 service.zenoh = ZenohNode(service.policy, s, m)
@@ -67,6 +87,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 service.zenoh.close()
             service.policy.close()
             m.model_loaded.set(0)
+            if quiet is not None:
+                access.removeFilter(quiet)
 
     app = FastAPI(
         title="nr3d policy service",

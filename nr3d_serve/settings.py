@@ -77,6 +77,11 @@ class Settings(BaseSettings):
     api_token: SecretStr | None = Field(
         None, description="when set, /v1/* requires 'Authorization: Bearer <token>'"
     )
+    access_log_act: bool = Field(
+        False,
+        description="uvicorn's access log lines for answered POST /v1/act (refusals and every other route"
+        " are always logged; at 30 Hz per robot these lines cost ~1 ms a request and say what the metrics say)",
+    )
 
     # --- Zenoh
     zenoh_enabled: bool = True

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -233,6 +234,21 @@ def test_bad_input_corpus_is_refused_clearly_and_the_service_keeps_serving(
     assert metric_value(text, "nr3d_stale_frames_dropped_total") >= 1
 
 
+def test_access_log_keeps_refusals_and_other_routes_but_not_answered_act_requests(
+    client: httpx.Client, server: Server
+) -> None:
+    assert client.post("/v1/act?probe=answered", **form(3)).status_code == 200
+    assert client.post("/v1/act?probe=refused", **form(3, state=[1.0])).status_code == 422
+    assert client.get("/healthz?probe=health").status_code == 200
+    deadline = time.monotonic() + 10
+    while "/healthz?probe=health" not in server.log() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    log = server.log()
+    assert '"GET /healthz?probe=health HTTP/1.1" 200' in log
+    assert '"POST /v1/act?probe=refused HTTP/1.1" 422' in log
+    assert "probe=answered" not in log
+
+
 def test_concurrent_requests_are_batched_and_each_gets_its_own_answer(
     client: httpx.Client, server: Server, models: dict[str, Path]
 ) -> None:
@@ -289,7 +305,12 @@ def test_schemathesis_finds_no_server_errors(server: Server) -> None:
 
 
 def test_auth_token_guards_v1_only(models: dict[str, Path], tmp_path: Path) -> None:
-    env = {"NR3D_MODEL": str(models["act"]), "NR3D_ZENOH_ENABLED": "0", "NR3D_API_TOKEN": "s3cret-token"}
+    env = {
+        "NR3D_MODEL": str(models["act"]),
+        "NR3D_ZENOH_ENABLED": "0",
+        "NR3D_API_TOKEN": "s3cret-token",
+        "NR3D_ACCESS_LOG_ACT": "true",  # and this server logs its answered /v1/act requests too
+    }
     with running_server(env, tmp_path / "auth.log") as srv:
 
         def status(path: str, token: str | None) -> int:
@@ -320,6 +341,7 @@ def test_auth_token_guards_v1_only(models: dict[str, Path], tmp_path: Path) -> N
             )
         ).actions.shape == (4, 6)
         assert load_json(srv.url + "/readyz")["ready"]
+        assert '"POST /v1/act HTTP/1.1" 200' in srv.log()
 
 
 def test_startup_errors_name_the_setting(tmp_path: Path) -> None:
