@@ -16,7 +16,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -36,6 +36,7 @@ class ServiceProcess:
 
     ``model`` None serves what the settings pick (``NR3D_MODEL`` in ``env``, else the bundled default).
     ``clean_env`` drops the caller's own ``NR3D_*`` variables first, so an operator's settings stay out.
+    ``uvicorn_args`` are added to the command line (e.g. ``["--no-access-log"]``).
     """
 
     def __init__(
@@ -47,6 +48,7 @@ class ServiceProcess:
         threads: int = 1,
         clean_env: bool = False,
         log_level: str = "warning",
+        uvicorn_args: Sequence[str] = (),
     ) -> None:
         self.http_port, self.zenoh_port = free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.http_port}"
@@ -64,6 +66,7 @@ class ServiceProcess:
         base.update(env or {})
         self.env = base
         self.log_level = log_level
+        self.uvicorn_args = list(uvicorn_args)
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self, timeout_s: float = 90.0) -> ServiceProcess:
@@ -74,7 +77,7 @@ class ServiceProcess:
     def launch(self) -> None:
         """Start the process without waiting for it."""
         cmd = [sys.executable, "-m", "uvicorn", "nr3d_serve.app:app", "--host", "127.0.0.1"]
-        cmd += ["--port", str(self.http_port), "--log-level", self.log_level]
+        cmd += ["--port", str(self.http_port), "--log-level", self.log_level, *self.uvicorn_args]
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
 
