@@ -591,6 +591,20 @@ def val_loss(records: Path, task: str, variant: str) -> tuple[float, float] | No
     return r["validation"], r["train"]
 
 
+def two_proportion_z(a: dict[str, Any], b: dict[str, Any]) -> float:
+    """z of the difference of two success rates under the pooled null (0 when both are 0 or 1)."""
+    k, n = a["successes"] + b["successes"], a["episodes"] + b["episodes"]
+    p = k / n
+    se = math.sqrt(p * (1 - p) * (1 / a["episodes"] + 1 / b["episodes"]))
+    return (a["success_rate"] - b["success_rate"]) / se if se > 0 else 0.0
+
+
+def pooled(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Several evaluations of one policy kind as one: successes and episodes summed."""
+    k, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
+    return {"successes": k, "episodes": n, "success_rate": k / n}
+
+
 def fmt(res: dict[str, Any] | None) -> str:
     if res is None:
         return "not run"
@@ -727,10 +741,21 @@ def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
     results = {tree: load_results(tree) for tree in (root, *trees)}  # each tree's records read once
     reseeded = {t for tree in trees for (t, k) in results[tree] if k == "fused"}
     rows = []
-    for tree, res in results.items():
-        for t in [t for t in TASKS if t in reseeded and (t, "fused") in res and (t, "2d") in res]:
-            seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
-            rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
+    for t in [t for t in TASKS if t in reseeded]:
+        pairs = []  # (seed, fused result, 2D result) of every tree that has both
+        for tree, res in results.items():
+            if (t, "fused") in res and (t, "2d") in res:
+                seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
+                rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
+                pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
+        if len(pairs) > 1:  # every seed's episodes pooled, and the test of the pooled difference
+            f, b = pooled([p[1] for p in pairs]), pooled([p[2] for p in pairs])
+            z = two_proportion_z(f, b)
+            seeds = ", ".join(str(p[0]) for p in pairs)
+            rows.append(
+                f"| {t} | **pooled** ({seeds}) | {fmt(f)} | {fmt(b)} |"
+                f" {f['success_rate'] - b['success_rate']:+.2f} (z ≈ {z:.1f}) | |"
+            )
     if not rows:
         return []
     return [

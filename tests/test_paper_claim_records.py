@@ -122,3 +122,6 @@ def test_another_training_seed_joins_the_report(pc, tmp_path):
     section = doc.read_text().split("## Other training seeds", 1)[1].split("\n## ", 1)[0]
     assert "| place_in_bin | 0 | **0.75** (3/4;" in section and "| +0.50 |" in section
     assert "| place_in_bin | 1 | **0.25** (1/4;" in section and "| -0.25 |" in section
+    # both seeds' episodes pooled: fused 4/8 vs 2D-only 3/8, and the two-proportion z of that difference
+    assert "| place_in_bin | **pooled** (0, 1) | **0.50** (4/8;" in section
+    assert "**0.38** (3/8;" in section and "| +0.12 (z ≈ 0.5) |" in section
