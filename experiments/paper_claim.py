@@ -7,7 +7,8 @@ the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed 
     # longer trainings on a GPU, four pipelines at once:
     python experiments/paper_claim.py --root runs/paper_claim_long --tasks stack_cube,place_in_bin --steps 20000 --device auto --jobs 4
 
-Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
+Stages, each skipped when its output exists (so an interrupted run resumes where it stopped; an interrupted
+training continues from its last periodic checkpoint):
 
   record    nr3d-sim record: 50 scripted-expert demonstrations per task (train split seeds), both cameras, RGB
             as lossless PNG plus ground-truth depth                    -> ROOT/data/<task>/
@@ -153,12 +154,13 @@ def write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-def run_command(cmd: list[str], log_file: Path) -> float:
-    """Run a CLI stage, its output into ``log_file``; returns wall seconds; raises on a non-zero exit."""
+def run_command(cmd: list[str], log_file: Path, append: bool = False) -> float:
+    """Run a CLI stage, its output into ``log_file`` (after what it holds with ``append``); returns wall
+    seconds; raises on a non-zero exit."""
     log_file.parent.mkdir(parents=True, exist_ok=True)
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
-    with open(log_file, "w") as f:
+    with open(log_file, "a" if append else "w") as f:
         rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
     wall = time.perf_counter() - t0
     if rc != 0:
@@ -255,12 +257,21 @@ def train_command(root: Path, task: str, v: Variant, recipe: Recipe) -> tuple[li
 
 
 def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> Path:
+    """Train one variant; a finished training (its stage logged) is kept. nr3d-train writes the checkpoint every
+    ``ckpt_every`` steps, so a checkpoint without its stage entry is an interrupted training: it is resumed
+    (the checkpoint's config, optimizer, RNG and schedule), not taken for a finished one."""
     cmd, ckpt, cfg_file = train_command(root, task, v, recipe)
-    if ckpt.is_file():
+    if ckpt.is_file() and log.find("train", task, v.name) is not None:
         return ckpt
-    write_json(cfg_file, variant_config(task, v, recipe))
-    wall = run_command(cmd, root / "logs" / f"train_{task}_{v.name}.log")
-    log.add("train", task, v.name, shlex.join(cmd), wall, config=variant_config(task, v, recipe))
+    resumed = ckpt.is_file()
+    if resumed:
+        i = cmd.index("--config")
+        cmd = [*cmd[:i], *cmd[i + 2 :], "--resume"]
+    else:
+        write_json(cfg_file, variant_config(task, v, recipe))
+    wall = run_command(cmd, root / "logs" / f"train_{task}_{v.name}.log", append=resumed)
+    extra = {"resumed": True} if resumed else {}
+    log.add("train", task, v.name, shlex.join(cmd), wall, config=variant_config(task, v, recipe), **extra)
     return ckpt
 
 
@@ -720,7 +731,8 @@ def stage_table(entries: Sequence[dict[str, Any]]) -> list[str]:
         "| stage | task | variant | wall s | finished (UTC) |",
         "|---|---|---|---|---|",
         *(
-            f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']} | {e['finished_utc']} |"
+            f"| {e['stage']} | {e['task']} | {e['variant']} | {e['wall_s']}"
+            f"{' (resumed: this part only)' if e.get('resumed') else ''} | {e['finished_utc']} |"
             for e in entries
         ),
     ]

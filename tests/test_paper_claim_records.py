@@ -125,3 +125,28 @@ def test_another_training_seed_joins_the_report(pc, tmp_path):
     # both seeds' episodes pooled: fused 4/8 vs 2D-only 3/8, and the two-proportion z of that difference
     assert "| place_in_bin | **pooled** (0, 1) | **0.50** (4/8;" in section
     assert "**0.38** (3/8;" in section and "| +0.12 (z ≈ 0.5) |" in section
+
+
+def test_an_interrupted_training_is_resumed_not_taken_for_finished(pc, tmp_path, monkeypatch):
+    """nr3d-train checkpoints every ckpt_every steps: a checkpoint whose stage was never logged is resumed."""
+    root, ran = tmp_path / "r", []
+
+    def fake_run(cmd: list[str], log_file: Path, append: bool = False) -> float:
+        ran.append((cmd, append))
+        return 1.0
+
+    monkeypatch.setattr(pc, "run_command", fake_run)
+    log, v, recipe = pc.Log(root), pc.VARIANTS["fused"], pc.Recipe(steps=30)
+    _, ckpt, _ = pc.train_command(root, "touch_cube", v, recipe)
+    pc.train_stage(root, "touch_cube", v, recipe, log)  # nothing there: a fresh training from the config
+    assert "--config" in ran[-1][0] and "--resume" not in ran[-1][0] and ran[-1][1] is False
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    ckpt.write_bytes(b"periodic checkpoint")
+    (root / "stages" / "train__touch_cube__fused.json").unlink()  # as if killed before the stage was logged
+    pc.train_stage(root, "touch_cube", v, recipe, log)
+    cmd, append = ran[-1]
+    assert cmd[-1] == "--resume" and "--config" not in cmd and append is True
+    assert log.find("train", "touch_cube", "fused")["resumed"] is True
+    assert "(resumed: this part only)" in "\n".join(pc.stage_table(log.entries))
+    pc.train_stage(root, "touch_cube", v, recipe, log)  # finished and logged: kept
+    assert len(ran) == 2
