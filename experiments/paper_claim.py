@@ -4,6 +4,7 @@ the 2D-only baseline (fusion "none"), same config, data, steps and seed, closed 
     python experiments/paper_claim.py                                # touch_cube: fused vs 2D-only, 100 eps each
     python experiments/paper_claim.py --tasks touch_cube,stack_cube,place_in_bin --int8 --ablations
     python experiments/paper_claim.py --report-only                  # rewrite docs/results.md from the records
+                                                                     # (with the <name>_long and <name>_seed* ones)
     # longer trainings on a GPU, four pipelines at once:
     python experiments/paper_claim.py --root runs/paper_claim_long --tasks stack_cube,place_in_bin --steps 20000 --device auto --jobs 4
 
@@ -201,6 +202,12 @@ def archive(root: Path, records: Path) -> None:
             losses = final_losses(root / "logs" / f"train_{e['task']}_{e['variant']}.log")
             if losses is not None:
                 write_json(records / "losses" / f"{e['task']}_{e['variant']}.json", losses)
+
+
+def default_longer(records: Path) -> Path | None:
+    """The longer-training records recorded beside ``records`` (``<name>_long``), when there are any."""
+    long = records.parent / f"{records.name}_long"
+    return long if (long / "eval").is_dir() else None
 
 
 def rel(p: Path) -> str:
@@ -1031,7 +1038,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--longer",
         type=Path,
         default=None,
-        help="a second run tree (same recipe, more --steps) whose fused and 2D-only results join the report",
+        help="a second run tree (same recipe, more --steps) whose fused and 2D-only results join the report"
+        " (default: the records named <records>_long)",
     )
     p.add_argument(
         "--seed-tree",
@@ -1137,7 +1145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     log = Log(root)
     records = args.records or records_for(root)
-    longer = records_for(args.longer) if args.longer is not None else None
+    longer = records_for(args.longer) if args.longer is not None else default_longer(records)
     seed_trees = [records_for(t) for t in args.seed_tree] or sorted(
         records.parent.glob(f"{records.name}_seed*")
     )  # the seed trees recorded beside this one

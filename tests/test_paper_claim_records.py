@@ -150,3 +150,10 @@ def test_an_interrupted_training_is_resumed_not_taken_for_finished(pc, tmp_path,
     assert "(resumed: this part only)" in "\n".join(pc.stage_table(log.entries))
     pc.train_stage(root, "touch_cube", v, recipe, log)  # finished and logged: kept
     assert len(ran) == 2
+
+
+def test_the_longer_records_beside_a_tree_are_found(pc, tmp_path):
+    records = tmp_path / "records" / "claim"
+    assert pc.default_longer(records) is None
+    pc.write_json(records.parent / "claim_long" / "eval" / "place_in_bin" / "fused.json", {"episodes": 1})
+    assert pc.default_longer(records) == records.parent / "claim_long"
