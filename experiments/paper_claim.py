@@ -271,14 +271,18 @@ def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> 
     if ckpt.is_file() and log.find("train", task, v.name) is not None:
         return ckpt
     resumed = ckpt.is_file()
-    if resumed:
+    if (
+        resumed
+    ):  # the run goes on with the config it started from (the file written then), whatever --steps says now
         i = cmd.index("--config")
         cmd = [*cmd[:i], *cmd[i + 2 :], "--resume"]
+        cfg = json.loads(cfg_file.read_text()) if cfg_file.is_file() else variant_config(task, v, recipe)
     else:
-        write_json(cfg_file, variant_config(task, v, recipe))
+        cfg = variant_config(task, v, recipe)
+        write_json(cfg_file, cfg)
     wall = run_command(cmd, root / "logs" / f"train_{task}_{v.name}.log", append=resumed)
     extra = {"resumed": True} if resumed else {}
-    log.add("train", task, v.name, shlex.join(cmd), wall, config=variant_config(task, v, recipe), **extra)
+    log.add("train", task, v.name, shlex.join(cmd), wall, config=cfg, **extra)
     return ckpt
 
 

@@ -143,10 +143,11 @@ def test_an_interrupted_training_is_resumed_not_taken_for_finished(pc, tmp_path,
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     ckpt.write_bytes(b"periodic checkpoint")
     (root / "stages" / "train__touch_cube__fused.json").unlink()  # as if killed before the stage was logged
-    pc.train_stage(root, "touch_cube", v, recipe, log)
+    pc.train_stage(root, "touch_cube", v, pc.Recipe(steps=99), log)  # a re-run that asks for other steps
     cmd, append = ran[-1]
     assert cmd[-1] == "--resume" and "--config" not in cmd and append is True
-    assert log.find("train", "touch_cube", "fused")["resumed"] is True
+    entry = log.find("train", "touch_cube", "fused")
+    assert entry["resumed"] is True and entry["config"]["train"]["steps"] == 30  # the config it started with
     assert "(resumed: this part only)" in "\n".join(pc.stage_table(log.entries))
     pc.train_stage(root, "touch_cube", v, recipe, log)  # finished and logged: kept
     assert len(ran) == 2
