@@ -26,7 +26,15 @@ from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from nr3d_serve.errors import InputError, ProtocolError
-from nr3d_serve.protocol import age_ms, as_float32, decode_frame, encode_actions, loads_json
+from nr3d_serve.protocol import (
+    INT64_MAX,
+    INT64_MIN,
+    age_ms,
+    as_float32,
+    decode_frame,
+    encode_actions,
+    loads_json,
+)
 from nr3d_serve.runtime import decode_image
 from nr3d_serve.spec import ActionChunk, Observation
 
@@ -379,6 +387,8 @@ def _act_multipart(service: Service, parts: dict[str, bytes]) -> tuple[ActionChu
             seq = int(parts["seq"].decode("ascii").strip())
         except (UnicodeDecodeError, ValueError) as e:
             raise InputError(f"'seq' must be an integer, got {parts['seq'][:20]!r}") from e
+        if not INT64_MIN <= seq <= INT64_MAX:
+            raise InputError(f"'seq' must fit a signed 64-bit integer, got {parts['seq'][:24]!r}")
     cams = [n for n in parts if n not in RESERVED_PARTS]
     unknown = sorted(set(cams) - set(spec.camera_names))
     missing = [c for c in spec.camera_names if c not in parts]

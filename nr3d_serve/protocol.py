@@ -126,6 +126,9 @@ def loads_json(data: bytes, where: str) -> Any:
         raise ProtocolError(f"{where} is not usable JSON: nested too deeply") from e
 
 
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
 def _int(d: Any, key: str, where: str) -> int:
     if not isinstance(d, dict) or key not in d:
         raise ProtocolError(f"{where}: missing '{key}'")
@@ -133,6 +136,20 @@ def _int(d: Any, key: str, where: str) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise ProtocolError(f"{where}.{key} must be an integer, got {v!r}")
     return v
+
+
+def _i64(v: Any, where: str) -> int:
+    """A sequence number or timestamp: an integer that fits a signed 64-bit field (what a C++ peer reads)."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise ProtocolError(f"{where} must be an integer, got {v!r}")
+    v = int(v)
+    if not INT64_MIN <= v <= INT64_MAX:
+        raise ProtocolError(f"{where} must fit a signed 64-bit integer, got {v}")
+    return v
+
+
+def _int64(d: Any, key: str, where: str) -> int:
+    return _i64(_int(d, key, where), f"{where}.{key}")
 
 
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -200,8 +217,8 @@ def encode_frame(msg: FrameMessage) -> bytes:
     header: dict[str, Any] = {
         "type": "frame",
         "robot_id": msg.robot_id,
-        "seq": int(msg.seq),
-        "stamp_ns": int(msg.stamp_ns),
+        "seq": _i64(msg.seq, "frame.seq"),
+        "stamp_ns": _i64(msg.stamp_ns, "frame.stamp_ns"),
         "state": _floats_list(msg.state, "state"),
         "images": images,
     }
@@ -218,7 +235,7 @@ def decode_frame(buf: bytes | bytearray | memoryview) -> FrameMessage:
     robot_id = h.get("robot_id", "")
     if not isinstance(robot_id, str):
         raise ProtocolError("robot_id must be a string")
-    seq, stamp = _int(h, "seq", "frame"), _int(h, "stamp_ns", "frame")
+    seq, stamp = _int64(h, "seq", "frame"), _int64(h, "stamp_ns", "frame")
     state = _finite_floats(h.get("state"), "state")
     ims = h.get("images")
     if not isinstance(ims, list) or not ims:
@@ -263,9 +280,9 @@ def encode_actions(chunk: ActionChunk, robot_id: str = "", sent_stamp_ns: int | 
     header = {
         "type": "actions",
         "robot_id": robot_id,
-        "seq": int(chunk.seq),
-        "frame_stamp_ns": int(chunk.frame_stamp_ns),
-        "sent_stamp_ns": int(now_ns() if sent_stamp_ns is None else sent_stamp_ns),
+        "seq": _i64(chunk.seq, "actions.seq"),
+        "frame_stamp_ns": _i64(chunk.frame_stamp_ns, "actions.frame_stamp_ns"),
+        "sent_stamp_ns": _i64(now_ns() if sent_stamp_ns is None else sent_stamp_ns, "actions.sent_stamp_ns"),
         "names": list(chunk.names),
         "shape": list(a.shape),
         "dtype": "float32-le",
@@ -299,8 +316,8 @@ def decode_actions(buf: bytes | bytearray | memoryview) -> tuple[ActionChunk, di
     chunk = ActionChunk(
         actions=arr,
         names=tuple(str(n) for n in names),
-        seq=_int(h, "seq", "actions"),
-        frame_stamp_ns=_int(h, "frame_stamp_ns", "actions"),
+        seq=_int64(h, "seq", "actions"),
+        frame_stamp_ns=_int64(h, "frame_stamp_ns", "actions"),
         model_id=str(h.get("model_id", "")),
         timing_ms={str(k): float(v) for k, v in timing.items()} if isinstance(timing, dict) else {},
     )
@@ -322,7 +339,9 @@ def _error_from_header(h: dict[str, Any]) -> ErrorMessage:
     return ErrorMessage(
         code=str(h.get("code", "unknown")),
         message=str(h.get("message", "")),
-        seq=seq if isinstance(seq, int) and not isinstance(seq, bool) else None,
+        seq=seq
+        if isinstance(seq, int) and not isinstance(seq, bool) and INT64_MIN <= seq <= INT64_MAX
+        else None,
         robot_id=str(h.get("robot_id", "")),
     )
 
@@ -358,8 +377,8 @@ def encode_joints(msg: JointsMessage) -> bytes:
     header: dict[str, Any] = {
         "type": "joints",
         "robot_id": msg.robot_id,
-        "stamp_ns": int(msg.stamp_ns),
-        "seq": int(msg.seq),
+        "stamp_ns": _i64(msg.stamp_ns, "joints.stamp_ns"),
+        "seq": _i64(msg.seq, "joints.seq"),
         "names": list(msg.names),
         "positions": _floats_list(msg.positions, "positions"),
         "status": msg.status,
@@ -387,13 +406,13 @@ def decode_joints(buf: bytes | bytearray | memoryview) -> JointsMessage:
     eff = _finite_floats(h["efforts"], "efforts", n) if h.get("efforts") is not None else None
     return JointsMessage(
         robot_id=str(h.get("robot_id", "")),
-        stamp_ns=_int(h, "stamp_ns", "joints"),
+        stamp_ns=_int64(h, "stamp_ns", "joints"),
         names=tuple(names),
         positions=pos,
         velocities=vel,
         efforts=eff,
         status=str(h.get("status", "ok")),
-        seq=_int(h, "seq", "joints") if "seq" in h else 0,
+        seq=_int64(h, "seq", "joints") if "seq" in h else 0,
     )
 
 

@@ -182,6 +182,7 @@ def _bad_requests() -> list[tuple[str, dict, int, str]]:
         ("K unknown camera", form(1, intr={"front": K(), "wrist": K(), "top": K()}), 422, "unknown camera"),
         ("no intrinsics", form(1, intr=None), 422, "intrinsics for camera 'front' are required"),
         ("seq not int", _with_seq(form(1), "x"), 422, "'seq' must be an integer"),
+        ("seq beyond int64", _with_seq(form(1), 2**63), 422, "'seq' must fit a signed 64-bit integer"),
         # what json and numpy refuse with errors of their own: never a 500
         (
             "state over the digit limit",

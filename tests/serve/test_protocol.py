@@ -153,6 +153,8 @@ GOOD_HEADER = {
             "rgb8 needs",
         ),
         (_raw(dict(GOOD_HEADER, seq="1"), b"abc"), "seq must be an integer"),
+        (_raw(dict(GOOD_HEADER, seq=2**63), b"abc"), "seq must fit a signed 64-bit"),  # what a C++ peer reads
+        (_raw(dict(GOOD_HEADER, stamp_ns=-(2**63) - 1), b"abc"), "stamp_ns must fit a signed 64-bit"),
         (_raw(dict(GOOD_HEADER, intrinsics={"f": [1, 2, 3]}), b"abc"), "9 numbers"),
         (_raw(GOOD_HEADER, b"abc", kind=2), "expected a frame message"),
     ],
@@ -167,6 +169,17 @@ def test_encoder_refuses_non_finite_state() -> None:
     f.state = np.array([np.inf], np.float32)
     with pytest.raises(ProtocolError, match="NaN or infinite"):
         encode_frame(f)
+
+
+def test_encoders_refuse_sequence_numbers_beyond_int64() -> None:
+    f = _frame()
+    f.seq = 2**64
+    with pytest.raises(ProtocolError, match=r"frame\.seq must fit a signed 64-bit"):
+        encode_frame(f)
+    chunk = ActionChunk(np.zeros((2, 2), np.float32), ("a", "b"), seq=2**63 - 1)
+    assert decode_actions(encode_actions(chunk))[0].seq == 2**63 - 1  # the largest one goes through
+    with pytest.raises(ProtocolError, match=r"actions\.frame_stamp_ns must fit"):
+        encode_actions(ActionChunk(np.zeros((2, 2), np.float32), ("a", "b"), frame_stamp_ns=-(2**64)))
 
 
 def test_actions_with_wrong_payload_length_are_refused() -> None:
