@@ -21,17 +21,24 @@ from .model.policy import IMAGENET_MEAN, IMAGENET_STD
 def align_scale_shift(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-image least-squares (s, t), each (B,), so that s·pred + t ≈ target on ``mask``; inputs (B, H, W)."""
+    """Per-image least-squares (s, t), each (B,), so that s·pred + t ≈ target on ``mask``; inputs (B, H, W).
+
+    Solved about the masked means (s = cov(pred, target) / var(pred), t = mean target - s·mean pred): the raw
+    2x2 normal equations cancel catastrophically in float32 when the prediction's offset is large beside its
+    spread, and the loss would then stop being zero for an affine copy of the target.
+    """
     m = mask.float().flatten(1)
     p, g = pred.flatten(1), target.flatten(1)
-    a00, a01, a11 = (m * p * p).sum(1), (m * p).sum(1), m.sum(1)
-    b0, b1 = (m * p * g).sum(1), (m * g).sum(1)
-    det = a00 * a11 - a01 * a01
-    ok = det.abs() > 1e-12
-    safe = torch.where(ok, det, torch.ones_like(det))
-    s = torch.where(ok, (a11 * b0 - a01 * b1) / safe, torch.zeros_like(det))
-    # a constant prediction cannot be scaled: the best fit is the mean target
-    t = torch.where(ok, (a00 * b1 - a01 * b0) / safe, b1 / a11.clamp(min=1.0))
+    n = m.sum(1)
+    n_safe = n.clamp(min=1.0)
+    p_mean, g_mean = (m * p).sum(1) / n_safe, (m * g).sum(1) / n_safe
+    pc, gc = m * (p - p_mean[:, None]), m * (g - g_mean[:, None])
+    var = (pc * pc).sum(1) / n_safe
+    cov = (pc * gc).sum(1) / n_safe
+    # a prediction constant to within rounding cannot be scaled: the best fit is the mean target
+    ok = var > (1e-6 * p_mean) ** 2 + 1e-30
+    s = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.zeros_like(var))
+    t = g_mean - s * p_mean
     return s, t
 
 

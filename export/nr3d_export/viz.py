@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from nr3d_export.fileio import atomic_write
+from nr3d_export.fileio import StagedFiles, dir_write_problem
 from nr3d_serve.errors import ConfigError, InputError, Nr3dError
 
 if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn
@@ -288,12 +288,17 @@ def read_ply(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, :3].astype(np.float32), rows[:, 3:].astype(np.uint8)
 
 
-def _write_bytes(path: Path, blob: bytes) -> None:
-    def write(tmp: str) -> None:
-        with open(tmp, "wb") as f:
-            f.write(blob)
+def _figure_png(fig: Figure) -> bytes:
+    import io
 
-    atomic_write(path, write)
+    import matplotlib.pyplot as plt
+
+    try:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100)
+        return buf.getvalue()
+    finally:
+        plt.close(fig)
 
 
 def _side_view(
@@ -368,15 +373,6 @@ def errors_figure(
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=6)
     return fig
-
-
-def _write_figure(path: Path, fig: Figure) -> None:
-    import matplotlib.pyplot as plt
-
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    finally:
-        plt.close(fig)
 
 
 # ------------------------------------------------------------------------------------------------- inputs
@@ -474,7 +470,11 @@ def depth_net_prediction(checkpoint: str, rgb: np.ndarray) -> tuple[np.ndarray, 
 
 
 def visualise(args: argparse.Namespace) -> dict:
-    """Everything the CLI does; returns the printed summary. Files are written only after every check passed."""
+    """Everything the CLI does; returns the printed summary. Files are written only after every check passed,
+    and all together: a failure leaves none of them (and the old ones of an earlier run) in place."""
+    problem = dir_write_problem(args.out)
+    if problem is not None:
+        raise ConfigError(f"--out {str(args.out)!r} {problem}; expected a directory to write the clouds into")
     size = parse_size(args.size) if args.size else None
     if args.image or args.depth:
         if not (args.image and args.depth):
@@ -531,15 +531,21 @@ def visualise(args: argparse.Namespace) -> dict:
         "shift_sweep": sweep,
         "files": {key: str(p) for key, p in paths.items()},
     }
-    figs = (clouds_figure(clouds, aligned, labels), errors_figure(err_maps, labels, sweep, args.scale))
     m = clouds.mask
-    _write_bytes(paths["gt"], ply_bytes(clouds.gt[m], rgb[m], binary))
+    blobs = {"gt": ply_bytes(clouds.gt[m], rgb[m], binary)}
     for name in aligned:
         ok = m & np.all(np.isfinite(clouds.pseudo[name]), axis=2)
-        _write_bytes(paths[name], ply_bytes(clouds.pseudo[name][ok], rgb[ok], binary))
-    _write_figure(paths["clouds_png"], figs[0])
-    _write_figure(paths["errors_png"], figs[1])
-    _write_bytes(paths["metrics_json"], (json.dumps(summary, indent=2) + "\n").encode())
+        blobs[name] = ply_bytes(clouds.pseudo[name][ok], rgb[ok], binary)
+    blobs["clouds_png"] = _figure_png(clouds_figure(clouds, aligned, labels))
+    blobs["errors_png"] = _figure_png(errors_figure(err_maps, labels, sweep, args.scale))
+    blobs["metrics_json"] = (json.dumps(summary, indent=2) + "\n").encode()
+    try:
+        with StagedFiles() as staged:
+            for key, blob in blobs.items():
+                staged.add_file(paths[key], blob)
+            staged.commit()
+    except OSError as e:
+        raise ConfigError(f"cannot write the results into --out {str(out)!r}: {e}") from e
     return summary
 
 

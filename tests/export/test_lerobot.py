@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from nr3d_export.data.lerobot import LeRobotDataset, LeRobotWriter
@@ -214,3 +215,57 @@ def test_reader_and_writer_do_not_import_torch():
         "assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _edit_episode_meta(root, episode: int, **values) -> None:
+    p = root / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(p).to_pylist()
+    rows[episode].update(values)
+    pq.write_table(pa.Table.from_pylist(rows), p)
+
+
+def test_episodes_on_the_same_video_frames_are_refused_not_left_undecoded(tmp_path):
+    """Episode 1's from_timestamp pointing at episode 0's frames used to leave episode 0's rows as uninitialised
+    memory: random pixels that trained silently."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=8, image_size=(32, 32))
+    _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": 0.0})
+    ds = LeRobotDataset(root)
+    with pytest.raises(DatasetError, match=r"episode 1: .*frames \[0, 8\) .*which episode 0 already uses"):
+        ds.images("front")
+    _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": -0.5})
+    with pytest.raises(DatasetError, match="before the file's first frame"):
+        LeRobotDataset(root).images("front")
+    _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": None})
+    with pytest.raises(DatasetError, match="must be numbers"):
+        LeRobotDataset(root).images("front")
+    np.testing.assert_array_equal(ds.images("side")[8:], LeRobotDataset(root).images("side")[8:])
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda i: i.update(fps=0), r"'fps' is 0; expected a number > 0"),
+        (lambda i: i.update(fps="nan"), r"'fps' is 'nan'; expected a number > 0"),
+        (lambda i: i["features"]["action"].pop("shape"), r"feature 'action' has shape None; expected \[D\]"),
+        (
+            lambda i: i["features"]["observation.state"].update(shape="6"),
+            r"'observation.state' has shape '6'",
+        ),
+        (lambda i: i["features"].update({"observation.images.front": "video"}), r"are not mappings"),
+    ],
+)
+def test_malformed_info_json_is_a_dataset_error(tmp_path, edit, needle):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=4, image_size=(32, 32))
+    info = json.loads((root / "meta/info.json").read_text())
+    edit(info)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=needle):
+        LeRobotDataset(root)
+
+
+def test_a_dataset_without_episodes_is_refused_on_open(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    for p in (root / "data/chunk-000/file-000.parquet", root / "meta/episodes/chunk-000/file-000.parquet"):
+        pq.write_table(pq.read_table(p).slice(0, 0), p)
+    with pytest.raises(DatasetError, match="holds no episodes"):
+        LeRobotDataset(root)

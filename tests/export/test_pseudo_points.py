@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from nr3d_export import pseudo_point_map
+from nr3d_export.depth_pretrain import align_scale_shift, ssi_loss
 from nr3d_export.model.pseudo_points import PAPER_DEPTH_RANGE, ImplicitIntrinsics, normalize_disparity
 
 from nr3d_serve.spec import crop_intrinsics, intrinsics_from_fov, scale_intrinsics
@@ -122,3 +123,20 @@ def test_implicit_intrinsics_start_at_fov_prior_and_learn() -> None:
     p = pseudo_point_map(torch.rand(3, 1, 48, 64), k[:, 0])
     p[:, 0].abs().sum().backward()
     assert mod.log_scale.grad is not None and mod.log_scale.grad[0] != 0
+
+
+@pytest.mark.parametrize(("s", "t"), [(1e-4, 0.1), (1e-3, 5.0), (0.1, 10.0)])
+def test_ssi_loss_stays_zero_for_an_affine_copy_with_a_large_offset(s: float, t: float) -> None:
+    """The depth-pretraining loss must ignore any scale and shift of the prediction, also in float32 when the
+    offset dwarfs the spread (an untrained net's bias): the raw normal equations used to cancel and fit
+    nonsense (loss 4 % to 200 % of the target's variance)."""
+    g = torch.Generator().manual_seed(0)
+    target = 1.0 / (0.3 + torch.rand(2, 96, 128, generator=g))  # disparity of 0.3-1.3 m
+    pred = s * target + t
+    variance = float(target.var(dim=(1, 2), unbiased=False).mean())
+    assert float(ssi_loss(pred, target)) < 1e-6 * variance
+    scale, shift = align_scale_shift(pred, target, torch.ones_like(target, dtype=torch.bool))
+    torch.testing.assert_close(scale, torch.full((2,), 1.0 / s), rtol=1e-3, atol=0.0)
+    torch.testing.assert_close(shift, torch.full((2,), -t / s), rtol=1e-3, atol=0.0)
+    # a constant prediction still fits the mean target: the loss is the target's variance
+    assert float(ssi_loss(torch.full_like(target, t), target)) == pytest.approx(variance, rel=1e-4)

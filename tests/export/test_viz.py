@@ -235,3 +235,21 @@ def test_depth_net_checkpoint_predicts_the_disparity(tmp_path, capsys) -> None:
     assert np.isfinite(printed["metrics"]["noreal3d_default"]["chamfer_m"])
     assert viz.main([*args, "--depth-net", str(tmp_path / "missing.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_unusable_out_is_a_clear_error_and_a_failed_write_leaves_no_half_result(tmp_path, capsys) -> None:
+    rgb, depth, _ = _scene()
+    cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.save(tmp_path / "d.npy", depth)
+    args = ["--image", str(tmp_path / "im.png"), "--depth", str(tmp_path / "d.npy")]
+    (tmp_path / "afile").write_text("x")
+    for out, needle in (("afile", "is not a directory"), ("afile/o", "cannot be made")):
+        assert viz.main([*args, "--out", str(tmp_path / out)]) == 2
+        err = capsys.readouterr().err
+        assert "ConfigError" in err and needle in err and "Traceback" not in err
+    # a directory where metrics.json goes: the write fails after the clouds are ready; none of them may be left
+    out = tmp_path / "o"
+    (out / "metrics.json").mkdir(parents=True)
+    assert viz.main([*args, "--out", str(out)]) == 2
+    assert "cannot write the results" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]

@@ -86,6 +86,22 @@ def _names_of(feature: Mapping[str, Any], dim: int) -> tuple[str, ...]:
     return tuple(f"{i}" for i in range(dim))
 
 
+def _vector_dim(feature: Mapping[str, Any], key: str, info_path: Path) -> int:
+    """The length D of a vector feature declared with ``"shape": [D]``."""
+    shape = feature.get("shape")
+    if not (
+        isinstance(shape, (list, tuple))
+        and len(shape) == 1
+        and isinstance(shape[0], int)
+        and not isinstance(shape[0], bool)
+        and shape[0] >= 1
+    ):
+        raise DatasetError(
+            f"{str(info_path)!r}: feature {key!r} has shape {shape!r}; expected [D] with an integer D >= 1"
+        )
+    return int(shape[0])
+
+
 class _RunningStats:
     """Exact min / max / mean / std over rows (float64 sums); for images, per channel over pixels in [0, 1]."""
 
@@ -552,6 +568,14 @@ class LeRobotDataset:
             self.fps = float(self.info["fps"])
         except (KeyError, TypeError, ValueError) as e:
             raise DatasetError(f"{str(info_path)!r}: 'fps' is missing or not a number") from e
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            # video frames are located by from_timestamp * fps: 0 or NaN would put every episode on frame 0
+            raise DatasetError(f"{str(info_path)!r}: 'fps' is {self.info['fps']!r}; expected a number > 0")
+        bad = sorted(k for k, f in feats.items() if not isinstance(f, dict))
+        if bad:
+            raise DatasetError(
+                f"{str(info_path)!r}: features {bad} are not mappings; expected {{'dtype': ..., 'shape': [...]}}"
+            )
         self.camera_keys = tuple(
             k for k, f in feats.items() if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("video", "image")
         )
@@ -572,9 +596,9 @@ class LeRobotDataset:
             # LeRobot writes (H, W, C) with names [height, width, channels]; a few datasets are channel-first.
             h, w = (shape[1], shape[2]) if list(names)[:1] == ["channels"] else (shape[0], shape[1])
             self.image_sizes[c] = (int(h), int(w))
-        a_dim = int(feats[ACTION_KEY]["shape"][0])
+        a_dim = _vector_dim(feats[ACTION_KEY], ACTION_KEY, info_path)
         self.action_names = _names_of(feats[ACTION_KEY], a_dim)
-        s_dim = int(feats[STATE_KEY]["shape"][0]) if STATE_KEY in feats else 0
+        s_dim = _vector_dim(feats[STATE_KEY], STATE_KEY, info_path) if STATE_KEY in feats else 0
         self.state_names = _names_of(feats[STATE_KEY], s_dim) if s_dim else ()
         self._load_tables(s_dim, a_dim)
         self._image_cache: dict[tuple[str, tuple[int, int] | None], np.ndarray] = {}
@@ -732,6 +756,10 @@ class LeRobotDataset:
                     " but the data files disagree"
                 )
             self.episodes.append(ep)
+        if not self.episodes:
+            raise DatasetError(
+                f"dataset {str(self.root)!r} holds no episodes (meta/episodes has no rows); expected at least one"
+            )
         if sum(e.length for e in self.episodes) != self.num_frames:
             raise DatasetError(
                 f"episodes cover {sum(e.length for e in self.episodes)} frames; data files hold {self.num_frames}"
@@ -799,7 +827,27 @@ class LeRobotDataset:
                 start = round(float(r[f"videos/{key}/from_timestamp"]) * self.fps)
             except KeyError as e:
                 raise DatasetError(f"episode {ep.index} metadata lacks the video column {e.args[0]!r}") from e
-            wanted.setdefault(path, {}).update({start + j: ep.from_index + j for j in range(ep.length)})
+            except (TypeError, ValueError) as e:
+                raise DatasetError(
+                    f"episode {ep.index} metadata: videos/{key}/ chunk_index, file_index and from_timestamp must"
+                    f" be numbers ({e})"
+                ) from e
+            rows = wanted.setdefault(path, {})
+            taken = [k for k in range(start, start + ep.length) if k in rows]
+            if start < 0 or taken:
+                # two episodes on the same frames (or before the file's start) would leave rows undecoded
+                where = (
+                    f"which episode {int(self.episode_index[rows[taken[0]]])} already uses"
+                    if taken
+                    else "before the file's first frame"
+                )
+                raise DatasetError(
+                    f"episode {ep.index}: videos/{key}/from_timestamp"
+                    f" {float(r[f'videos/{key}/from_timestamp'])!r} puts it on frames"
+                    f" [{start}, {start + ep.length}) of {str(path)!r}, {where}; expected each episode on"
+                    f" frames of its own (from_timestamp * fps, fps {self.fps:g})"
+                )
+            rows.update({start + j: ep.from_index + j for j in range(ep.length)})
         for path, rows in wanted.items():
             n = self._read_video(path, lambda k, bgr, rows=rows: put(rows[k], bgr) if k in rows else None)
             if n <= max(rows):
