@@ -2,7 +2,7 @@
 # Build from the repository root:  docker build -f docker/serve-cpu.Dockerfile -t nr3d-serve:cpu .
 FROM python:3.11-slim AS build
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
 COPY nr3d_serve ./nr3d_serve
 COPY export ./export
 COPY clients ./clients

@@ -1,8 +1,10 @@
 """docker/: what can be checked without a Docker engine (none runs on CI's machine).
 
-Every file the images COPY exists, every command they run parses with the project's own parsers or imports,
-the health check polls a route the service really has, every NR3D_* variable they set is a valid setting, and
-the compose file wires the arm to start only once the service is ready.
+Every file the images COPY exists, and every file pyproject.toml names for the build is among them; every
+command they run parses with the project's own parsers or imports; the serving images' install pulls no torch,
+followed through the package's dependencies and extras; the health check polls a route the service really has;
+every NR3D_* variable they set is a valid setting; and the compose file wires the arm to start only once the
+service is ready.
 """
 
 from __future__ import annotations
@@ -78,6 +80,34 @@ def test_every_copied_path_exists_in_the_build_context(dockerfile: Path) -> None
             assert (REPO / src).exists(), f"{dockerfile.name}: COPY {src} — no such path in the repository"
 
 
+def pyproject() -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        tomllib = pytest.importorskip("tomli")
+    return tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_images_that_build_the_package_copy_every_file_pyproject_names(dockerfile: Path) -> None:
+    # the build reads the readme and the license files: without LICENSE the image's wheel ships no license
+    # (setuptools only warns, for now, that the pattern matched nothing)
+    copied: set[str] = set()
+    for word, rest in instructions(dockerfile):
+        if word == "COPY" and "--from" not in rest:
+            *sources, _dest = shlex.split(rest)
+            copied.update(sources)
+    if "pyproject.toml" not in copied:
+        return
+    project = pyproject()["project"]
+    needed = [project["readme"], *project.get("license-files", [])]
+    for path in needed:
+        assert (REPO / path).is_file(), path
+        assert path in copied, (
+            f"{dockerfile.name}: pyproject.toml names {path}, which the image does not COPY"
+        )
+
+
 @pytest.mark.parametrize("name", ["serve-cpu.Dockerfile", "serve-gpu.Dockerfile"])
 def test_serving_images_run_the_app_and_check_readiness(name: str, monkeypatch) -> None:
     path = DOCKER / name
@@ -112,6 +142,46 @@ def test_no_torch_in_the_serving_images() -> None:
     for name in ("serve-cpu.Dockerfile", "serve-gpu.Dockerfile"):
         runs = " ".join(rest for word, rest in instructions(DOCKER / name) if word == "RUN")
         assert "torch" not in runs and "[train]" not in runs and "[dev]" not in runs, name
+
+
+def requirements_of(extras: set[str]) -> set[str]:
+    """Names of the distributions `pip install '.[extras]'` asks for, following nr3d[...] self-references."""
+    import re
+
+    project = pyproject()["project"]
+    optional = project.get("optional-dependencies", {})
+    names: set[str] = set()
+    todo, seen = [*project["dependencies"]], set()
+    todo += [r for e in extras for r in optional[e]]
+    while todo:
+        req = todo.pop()
+        m = re.match(r"\s*([A-Za-z0-9_.\-]+)\s*(?:\[([^\]]*)\])?", req)
+        assert m, req
+        name = m.group(1).lower().replace("_", "-")
+        if name == project["name"]:
+            for e in (m.group(2) or "").split(","):
+                e = e.strip()
+                if e and e not in seen:
+                    seen.add(e)
+                    todo += optional[e]
+        else:
+            names.add(name)
+    return names
+
+
+@pytest.mark.parametrize("name", ["serve-cpu.Dockerfile", "serve-gpu.Dockerfile"])
+def test_serving_images_install_no_torch_through_the_package(name: str) -> None:
+    # the package goes in as `.` (pip install / pip wheel) or as the wheel built from it: its dependencies and
+    # the extras named, followed through nr3d[...], must hold no torch
+    import re
+
+    runs = " ".join(rest for word, rest in instructions(DOCKER / name) if word == "RUN")
+    targets = re.findall(r"(?<![\w/])\.(?:\[([^\]]*)\])?(?=[\s'\"]|$)", runs)
+    assert targets, f"{name}: no `pip install .` / `pip wheel .` found"
+    extras = {e.strip() for t in targets for e in t.split(",") if e.strip()}
+    pulled = requirements_of(extras)
+    assert not {n for n in pulled if n.startswith("torch")}, (name, sorted(pulled))
+    assert "onnxruntime" in pulled
 
 
 def test_sim_image_runs_a_real_nr3d_sim_command() -> None:
