@@ -189,7 +189,7 @@ class CaptureSource(FrameSource):
     def read(self) -> tuple[np.ndarray, int]:
         deadline = time.monotonic() + self.timeout_s
         with self._cond:
-            while self._served == self._count:
+            while self._closed or self._served == self._count:  # closed: not even a frame grabbed before
                 if self._closed:
                     raise TransportError(f"camera {self.name!r} ({self.kind} {self.target!r}) is closed")
                 if self._ended is not None:

@@ -492,7 +492,9 @@ def test_zenoh_targets_garbage_and_estop_on_loopback():
             assert node.rejected > 0 and "magic" in node.last_error
             other = protocol.JointsMessage("r1", protocol.now_ns(), ("a", "b"), np.array([9.0, 9.0]))
             target_pub.put(protocol.encode_joints(other))  # well formed, but not this arm's joints
-            time.sleep(0.2)
+            deadline = time.monotonic() + 5  # polled: a fixed sleep is too short on a loaded host
+            while time.monotonic() < deadline and "do not match" not in node.last_error:
+                time.sleep(0.02)
             assert "do not match" in node.last_error
             assert abs(arm.q[0] - goal[0]) <= 0.02
             executor.put("nr3d/r1/estop", b"")

@@ -133,6 +133,18 @@ def _jpeg(i: int) -> bytes:
     return cv2.imencode(".jpg", rgb)[1].tobytes()
 
 
+def test_a_closed_source_refuses_reads_even_with_a_frame_grabbed_before_close(video):
+    src = open_source(str(video), "front", fov_deg=50.0, loop=True)
+    src.read()
+    deadline = time.monotonic() + 5
+    while src._count == src._served and time.monotonic() < deadline:  # a new frame, not yet read
+        time.sleep(0.01)
+    assert src._count > src._served
+    src.close()
+    with pytest.raises(TransportError, match=r"camera 'front'.*is closed"):
+        src.read()  # not the frame grabbed before close(): a closed camera delivers nothing
+
+
 def test_a_stalled_stream_is_reported_closes_at_once_and_the_grab_thread_lets_go_by_itself():
     """An HTTP MJPEG camera (multipart/x-mixed-replace, as IP cameras serve it) sends a few frames, then goes
     silent with the connection open: reads time out, close() returns at once, and the grab thread, left blocked
@@ -162,8 +174,10 @@ def test_a_stalled_stream_is_reported_closes_at_once_and_the_grab_thread_lets_go
     server = threading.Thread(target=camera, daemon=True)
     server.start()
     try:
+        # the stream read timeout (3 s) is far longer than close's wait (0.1 s): a close() that waited for the
+        # stuck read to end would take seconds, not a fraction of one
         src = open_source(
-            f"http://127.0.0.1:{port}/cam", "front", fov_deg=60, timeout_s=0.3, stream_timeout_s=1.0
+            f"http://127.0.0.1:{port}/cam", "front", fov_deg=60, timeout_s=0.3, stream_timeout_s=3.0
         )
         assert isinstance(src, CaptureSource) and src.kind == "stream"
         with pytest.raises(
@@ -172,15 +186,16 @@ def test_a_stalled_stream_is_reported_closes_at_once_and_the_grab_thread_lets_go
             for _ in range(20):
                 src.read()
         t0 = time.monotonic()
-        src.close()
-        assert time.monotonic() - t0 < 0.8  # promptly, although a read is stuck inside OpenCV
+        src.close(wait_s=0.1)
+        assert time.monotonic() - t0 < 1.5  # promptly, although a read is stuck inside OpenCV
+        assert src.grabbing  # ... which it is: the read has not returned yet
         with pytest.raises(TransportError, match="is closed"):
             src.read()
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 10
         while src.grabbing and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not src.grabbing, "the grab thread never left the stalled read (no stream read timeout)"
-        assert released.wait(2), "the capture was not released: the camera's connection is still open"
+        assert released.wait(5), "the capture was not released: the camera's connection is still open"
     finally:
         srv.close()
 

@@ -344,7 +344,11 @@ def test_the_ticker_counts_missed_ticks_instead_of_bursting():
     )
     stats = ex.run(duration_s=0.6)
     ex.stop()
-    assert 2 <= stats.missed_ticks <= 4
+    # the stall's deadlines are skipped right after it (tick 0); read from the records, so another stall of a
+    # loaded host elsewhere in the run does not change what is checked
+    gaps = [b.tick - a.tick - 1 for a, b in itertools.pairwise(ex.records)]
+    assert 2 <= gaps[0] <= 4, gaps
+    assert stats.missed_ticks == sum(gaps)  # every missed tick counted, none run late in a burst
     assert stats.ticks + stats.missed_ticks in range(17, 20)  # 0.6 s at 30 Hz, the schedule kept
     assert max(stats.late_ms) < 33.4  # after skipping, the next tick is on its own deadline again
 

@@ -228,7 +228,9 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
     # weights keep it on every x86 CPU.
     action_std = stats(6)["action"]["std"][:5].min().item()
     s32 = ort.InferenceSession(str(fp32))
-    for feeds in dataset_feeds(dataset, spec8, 12):
+    batches = dataset_feeds(dataset, spec8, 12)
+    assert sum(len(f["images"]) for f in batches) == 12  # the bound is checked on frames, not on none
+    for feeds in batches:
         err = np.abs(s8.run(None, feeds)[0] - s32.run(None, feeds)[0])[..., :5]
         assert err.max() <= 0.10 * action_std, err.max()
 

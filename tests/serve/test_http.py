@@ -193,6 +193,8 @@ def _bad_requests() -> list[tuple[str, dict, int, str]]:
         ("state nested deeply", _raw_state(good, "[" * 20_000 + "]" * 20_000), 400, "nested too deeply"),
         ("state 400-digit int", _raw_state(good, "[1" + "0" * 400 + ",0,0,0,0,0]"), 422, "beyond float32"),
         ("state beyond float32", _raw_state(good, "[1e300,0,0,0,0,0]"), 422, "beyond float32"),
+        # finite inputs the graph overflows on: refused like bad input, nothing answered (docs/serving.md)
+        ("actions not finite", form(1, state=[3e38] * 6), 422, "the policy produced NaN or infinite actions"),
         (
             "K beyond float32",
             form(1, intr={c: [[1e300, 0, 40], [0, 50, 24], [0, 0, 1]] for c in CAMS}),

@@ -70,9 +70,13 @@ def test_actions_error_joints_round_trip() -> None:
     assert header["robot_id"] == "arm1" and header["sent_stamp_ns"] > 0
     e = decode_error(encode_error(ErrorMessage("stale", "too old", seq=3, robot_id="arm1")))
     assert (e.code, e.message, e.seq, e.robot_id) == ("stale", "too old", 3, "arm1")
-    j = JointsMessage("arm1", 7, ("a", "b"), np.array([0.5, 1.0]), velocities=np.array([0.0, -1.0]), seq=2)
+    j = JointsMessage(
+        "arm1", 7, ("a", "b"), np.array([0.5, 1.0]), velocities=np.array([0.0, -1.0]), status="estop", seq=2
+    )
     k = decode_joints(encode_joints(j))
-    assert k.names == ("a", "b") and k.seq == 2 and k.efforts is None
+    assert (k.robot_id, k.stamp_ns, k.names, k.seq, k.status) == ("arm1", 7, ("a", "b"), 2, "estop")
+    assert k.efforts is None
+    np.testing.assert_array_equal(k.positions, [0.5, 1.0])
     np.testing.assert_array_equal(k.velocities, [0.0, -1.0])
 
 
@@ -187,3 +191,40 @@ def test_actions_with_wrong_payload_length_are_refused() -> None:
     buf = bytearray(encode_actions(chunk))
     with pytest.raises(ProtocolError, match="outside the 12-byte payload"):
         decode_actions(bytes(buf[:-4]))
+
+
+def _by_the_documented_layout(buf: bytes) -> tuple[int, dict, bytes]:
+    """A peer's decoder written from docs/protocol.md alone: u32 LE header length at offset 8, JSON, payload."""
+    magic, version, kind, reserved, hlen = struct.unpack_from("<4sBBHI", buf, 0)
+    assert (magic, version, reserved) == (b"NR3D", 1, 0)
+    return kind, json.loads(buf[12 : 12 + hlen].decode("utf-8")), buf[12 + hlen :]
+
+
+def test_messages_follow_the_documented_byte_layout() -> None:
+    """What a C++ peer reads: kind byte, JSON header, blobs by offset, actions as little-endian float32 rows."""
+    a = np.array([[1.5, -2.0, 0.25], [3.0, 4.5, -0.125]], np.float32)
+    chunk = ActionChunk(a, ("x", "y", "z"), seq=5, frame_stamp_ns=9, model_id="m")
+    kind, h, payload = _by_the_documented_layout(encode_actions(chunk, robot_id="arm1"))
+    assert kind == 2 and h["shape"] == [2, 3] and h["dtype"] == "float32-le" and h["names"] == ["x", "y", "z"]
+    assert (h["robot_id"], h["seq"], h["frame_stamp_ns"]) == ("arm1", 5, 9)
+    (blob,) = h["blobs"]
+    raw = payload[blob["offset"] : blob["offset"] + blob["length"]]
+    assert raw == struct.pack("<6f", 1.5, -2.0, 0.25, 3.0, 4.5, -0.125)  # row-major: time, then dimension
+    f = _frame()
+    kind, h, payload = _by_the_documented_layout(encode_frame(f))
+    assert kind == 1 and (h["robot_id"], h["seq"], h["stamp_ns"]) == ("arm1", 42, f.stamp_ns)
+    for im, e in zip(f.images, h["images"], strict=True):
+        b = h["blobs"][e["blob"]]
+        assert payload[b["offset"] : b["offset"] + b["length"]] == im.data
+        assert (e["camera"], e["encoding"], e["height"], e["width"]) == (
+            im.camera,
+            im.encoding,
+            im.height,
+            im.width,
+        )
+    assert h["intrinsics"]["front"] == f.intrinsics["front"].ravel().tolist()  # 9 numbers, row-major
+    kind, h, payload = _by_the_documented_layout(encode_error(ErrorMessage("stale", "too old", seq=3)))
+    assert kind == 3 and (h["code"], h["message"], h["seq"]) == ("stale", "too old", 3) and payload == b""
+    j = JointsMessage("arm1", 7, ("a", "b"), np.array([0.5, 1.0]), status="estop", seq=2)
+    kind, h, _ = _by_the_documented_layout(encode_joints(j))
+    assert kind == 4 and h["positions"] == [0.5, 1.0] and h["status"] == "estop" and h["names"] == ["a", "b"]

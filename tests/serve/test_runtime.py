@@ -18,7 +18,13 @@ from serve_helpers import png_claiming
 from nr3d_serve.cpu import cpu_int8_support, int8_saturation_warning
 from nr3d_serve.errors import CheckpointError, ConfigError, InputError
 from nr3d_serve.protocol import EncodedImage, FrameMessage
-from nr3d_serve.runtime import OnnxPolicy, decode_image, encode_image, image_header_size
+from nr3d_serve.runtime import (
+    OnnxPolicy,
+    decode_image,
+    encode_image,
+    frame_to_observation,
+    image_header_size,
+)
 from nr3d_serve.settings import DEFAULT_MODEL, Settings, load_settings
 from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
 
@@ -82,6 +88,10 @@ def test_answer_uses_resized_images_and_scaled_intrinsics(
     assert set(chunk.timing_ms) == {"decode", "queue", "inference", "total"}
     small = np.stack([cv2.resize(ims[c], (32, 32), interpolation=cv2.INTER_AREA) for c in CAMS])
     ks = np.stack([scale_intrinsics(k[c], 32 / 64, 32 / 48) for c in CAMS])
+    # the contract model reads mean colours only (blind to a flipped or shuffled image): check the pixels fed
+    fed_ims, fed_k, _ = policy.prepare(Observation(ims, np.arange(6.0), k))
+    np.testing.assert_array_equal(fed_ims, small)
+    np.testing.assert_allclose(fed_k, ks, rtol=1e-6)
     want = reference_actions(small, ks, np.arange(6.0, dtype=np.float32), models["act"])
     np.testing.assert_allclose(chunk.actions, want, rtol=1e-5, atol=1e-5)
     unscaled = reference_actions(
@@ -188,6 +198,27 @@ def test_rgb8_frames_are_served(policy: OnnxPolicy) -> None:
     chunk = policy.infer_frame(FrameMessage("r", 3, 0, ims, np.zeros(6, np.float32), k))
     direct = policy.infer(Observation({c: rgb(i, 32, 32) for i, c in enumerate(CAMS)}, np.zeros(6), k))
     np.testing.assert_allclose(chunk.actions, direct.actions, rtol=1e-6)
+    # packed rows taken as they are: a non-square image comes back pixel for pixel, not transposed
+    tall = [encode_image(rgb(i, 40, 24), c, "rgb8") for i, c in enumerate(CAMS)]
+    obs = frame_to_observation(FrameMessage("r", 4, 0, tall, np.zeros(6, np.float32), k), 10**6)
+    for i, c in enumerate(CAMS):
+        np.testing.assert_array_equal(obs.images[c], rgb(i, 40, 24))
+
+
+def test_non_finite_actions_are_refused_never_answered(
+    policy: OnnxPolicy, caplog: pytest.LogCaptureFixture
+) -> None:
+    """docs/serving.md: actions the model makes NaN or infinite are never sent; the request is refused and logged."""
+    k = {c: intrinsics_from_fov(48, 64, 60) for c in CAMS}
+    ims = {c: rgb(i) for i, c in enumerate(CAMS)}
+    huge = np.full(6, 3e38)  # finite in float32, so it passes the input checks; the graph overflows on it
+    with (
+        caplog.at_level("WARNING", logger="nr3d.runtime"),
+        pytest.raises(InputError, match="the policy produced NaN or infinite actions"),
+    ):
+        policy.infer(Observation(ims, huge, k, seq=77))
+    assert "NaN or infinite actions (frame seq 77)" in caplog.text
+    assert np.all(np.isfinite(policy.infer(Observation(ims, np.zeros(6), k)).actions))  # still serving
 
 
 def test_jpeg_with_an_exif_orientation_is_taken_as_captured() -> None:

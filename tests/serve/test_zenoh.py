@@ -64,6 +64,21 @@ def frame(seed: int, seq: int, robot: str = "", stamp: int | None = None) -> byt
     )
 
 
+def answered_once(session: zenoh.Session, robot: str, got: list[bytes]) -> None:
+    """Publish fresh frames (seq -1) on ``nr3d/<robot>/frame`` until the subscriber filling ``got`` has an answer:
+    the service then knows that subscriber, so what follows is not lost to a route still coming up."""
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        session.put(f"nr3d/{robot}/frame", frame(1, -1))
+        wait = time.monotonic() + 0.5
+        while time.monotonic() < wait:
+            if any(message_kind(m) == "actions" for m in got):
+                time.sleep(0.2)  # answers to the other warm-up frames still on their way
+                return
+            time.sleep(0.02)
+    raise AssertionError(f"no answer on nr3d/{robot}/actions within 20 s")
+
+
 def test_liveliness_token_announces_the_service(session: zenoh.Session) -> None:
     keys = [str(r.ok.key_expr) for r in session.liveliness().get("nr3d/service/*", timeout=2.0) if r.ok]
     assert keys == ["nr3d/service/test-svc"]
@@ -109,12 +124,13 @@ def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> N
 
     sub = session.declare_subscriber("nr3d/armf/actions", on_actions)
     pub = session.declare_publisher("nr3d/armf/frame")
-    time.sleep(0.3)
+    answered_once(session, "armf", got)
     frames = [frame(4, seq) for seq in range(50)]
     for f in frames:  # a burst: the service may skip frames but must answer the newest
         pub.put(f)
     assert done.wait(10), f"no answer for the last frame; got {len(got)} messages"
     seqs = [decode_actions(m)[0].seq for m in got if message_kind(m) == "actions"]
+    seqs = [s for s in seqs if s >= 0]  # not the warm-up's
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs) and seqs[-1] == 49
     assert 1 <= len(seqs) <= 50
     sub.undeclare()
@@ -123,15 +139,17 @@ def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> N
 
 def test_stale_and_malformed_messages_get_error_replies(session: zenoh.Session, server: Server) -> None:
     before = server.metrics()
-    errors: list[bytes] = []
-    sub = session.declare_subscriber("nr3d/arms/actions", lambda s: errors.append(s.payload.to_bytes()))
-    time.sleep(0.3)
+    got: list[bytes] = []
+    sub = session.declare_subscriber("nr3d/arms/actions", lambda s: got.append(s.payload.to_bytes()))
+    answered_once(session, "arms", got)
     old = frame(1, 7, stamp=now_ns() - 5 * 10**9)
     session.put("nr3d/arms/frame", old)
     session.put("nr3d/arms/frame", b"garbage, not a frame")
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 10
+    errors: list[bytes] = []
     while len(errors) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
+        errors = [m for m in got if message_kind(m) == "error"]
     codes = sorted(decode_error(m).code for m in errors)
     assert codes == ["bad_request", "stale"]
     assert any(decode_error(m).seq == 7 and "ms old" in decode_error(m).message for m in errors)
@@ -142,11 +160,15 @@ def test_stale_and_malformed_messages_get_error_replies(session: zenoh.Session, 
         ).recv()
         return reply.ok.payload.to_bytes()
 
+    o = obs(1)  # a state finite in float32 that the graph overflows on: nothing is answered
+    ims = [encode_image(o.images[c], c, "png") for c in CAMS]
+    overflowing = encode_frame(FrameMessage("", 9, now_ns(), ims, np.full(6, 3e38, np.float32), o.intrinsics))
     for payload, code, msg in [
         (b"", "bad_request", "too short"),
         (b"NR3D\x07" + bytes(20), "bad_request", "version 7"),
         (frame(1, 8, robot="someone-else"), "bad_request", "does not match"),
         (old, "stale", "ms old"),
+        (overflowing, "bad_request", "the policy produced NaN or infinite actions"),
     ]:
         e = decode_error(ask(payload))
         assert (e.code, msg in e.message) == (code, True), e
