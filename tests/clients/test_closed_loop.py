@@ -231,6 +231,20 @@ def test_sim_eval_cli_reports_an_unreachable_service(capsys):
     assert "nr3d-sim eval:" in capsys.readouterr().err
 
 
+def test_sim_eval_refuses_a_seed_that_would_reuse_training_layouts(capsys):
+    from nr3d_clients.sim.cli import main
+    from nr3d_clients.sim.evaluate import EvalConfig
+
+    from nr3d_serve.errors import ConfigError
+
+    # --seed -1000000 would evaluate at seeds 0, 1, ...: the layouts `nr3d-sim record --seed 0` demonstrated.
+    with pytest.raises(ConfigError, match="seed"):
+        EvalConfig(seed=-1_000_000)
+    rc = main(["eval", "--episodes", "1", "--seed", "-1000000", "--http", f"http://127.0.0.1:{free_port()}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--seed" in err and "got -1000000" in err  # refused before connecting
+
+
 class ExpertPolicy:
     """An oracle behind the Policy interface: the sim's scripted expert, planned once per episode, answered as
     chunks of its time-indexed joint targets after a model-like delay; chunk step 0 is the plan's target for the

@@ -99,6 +99,20 @@ def test_garbage_torque_never_reaches_the_joints():
     np.testing.assert_array_equal(sim.joint_positions(), q0)
 
 
+def test_a_garbage_teleport_is_refused_and_the_sim_keeps_running():
+    # A NaN pose reached mj_forward and crashed the whole process (SIGSEGV in MuJoCo's collision code).
+    sim = KochSim("touch_cube", image_size=(32, 40))
+    q0 = sim.joint_positions()
+    for bad in ([np.nan] * 6, [0.1] * 5, [0, 0, np.inf, 0, 0, 0]):
+        with pytest.raises(InputError, match="6 finite joint angles"):
+            sim.set_joint_positions(np.array(bad))
+    np.testing.assert_array_equal(sim.joint_positions(), q0)
+    sim.set_joint_positions(np.full(6, 0.1))
+    sim.step(0.01)
+    assert np.all(np.isfinite(sim.joint_positions()))
+    sim.close()
+
+
 def test_pd_source_tracks_a_joint_target_with_realistic_torques():
     src = PDTorqueSource()
     sim = KochSim("touch_cube", image_size=(32, 40), torque_source=src)

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -84,3 +88,45 @@ def test_record_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
     rc = main(["record", "--task", "touch_cube", "--episodes", "0", "--out", str(out)])
     assert rc == 2 and "episodes" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_record_refuses_seeds_outside_the_training_split_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "leak"
+    # 5 episodes try up to 15 seeds: 999990..1000004 would include the eval split's first layouts.
+    rc = main(["record", "--task", "touch_cube", "--episodes", "5", "--out", str(out), "--seed", "999990"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "evaluation split" in err and "1000004" in err
+    rc = main(["record", "--task", "touch_cube", "--episodes", "1", "--out", str(out), "--seed", "-3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "seed must be an integer >= 0, got -3" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_record_into_a_path_below_a_file_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("not a directory")
+    rc = main(
+        ["record", "--task", "touch_cube", "--episodes", "1", "--out", str(tmp_path / "notes.txt" / "ds")]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "notes.txt' is a file, not a directory" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_ctrl_c_while_recording_exits_130_and_leaves_nothing(tmp_path):
+    # A real SIGINT to a real recording process, once its dataset writer exists (the hidden partial directory).
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "nr3d_clients.sim.cli", "record", "--task", "stack_cube", "--episodes", "3",
+         "--out", str(tmp_path / "ds"), "--image-size", "32x40", "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a background shell ignores SIGINT
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not any(p.name.startswith(".ds.partial-") for p in tmp_path.iterdir()):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    time.sleep(1.0)  # inside the first episode
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "nothing was written" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []  # no dataset, no partial directory

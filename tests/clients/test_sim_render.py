@@ -7,7 +7,7 @@ import pytest
 from nr3d_clients.sim.arm_model import CUBE_HALF
 from nr3d_clients.sim.env import KochSim
 
-from nr3d_serve.errors import InputError
+from nr3d_serve.errors import ConfigError, InputError
 
 H, W = 64, 80
 
@@ -52,6 +52,18 @@ def test_both_cameras_render_the_configured_size(sim):
     assert sim.render("top", 48, 64).shape == (48, 64, 3)
     with pytest.raises(InputError, match="unknown camera"):
         sim.render("ceiling")
+
+
+def test_an_explicit_render_size_is_checked_like_the_configured_one(sim):
+    # Beyond the 960x1280 offscreen framebuffer, negative or fractional: a clear ConfigError, not MuJoCo's
+    # ValueError / TypeError, and no intrinsics with a negative focal length for a size that cannot be rendered.
+    for h, w in ((1000, 100), (100, 2000), (-5, 40), (4.5, 40)):
+        for call in (sim.render, sim.render_depth, sim.intrinsics):
+            with pytest.raises(
+                ConfigError, match=r"image size must be HxW integers within 8\.\.960 x 8\.\.1280"
+            ):
+                call("front", h, w)
+    assert sim.render("front", 960, 16).shape == (960, 16, 3)  # the limits themselves render
 
 
 def test_intrinsics_follow_the_field_of_view():

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
-from nr3d_clients.sim.arm_model import CUBE_HALF, GRIPPER_CLOSED, GRIPPER_OPEN
+from nr3d_clients.sim.arm_model import BLOCK_HALF, CUBE_HALF, GRIPPER_CLOSED, GRIPPER_OPEN
 from nr3d_clients.sim.env import KochSim, PDTorqueSource
 from nr3d_clients.sim.expert import IKSolver, jaw_yaw_for, top_down_rotation
 from nr3d_clients.sim.recorder import PDDrive, run_expert_episode
@@ -60,6 +62,23 @@ def test_eval_split_uses_seeds_disjoint_from_training():
         episode_seed("test", 0)
     with pytest.raises(ConfigError, match="unknown task 'juggle'"):
         get_task("juggle")
+
+
+def test_seeds_that_would_leave_their_split_are_refused():
+    # A training base seed near the offset would record the very layouts `nr3d-sim eval --seed 0` scores.
+    assert episode_seed("train", 9, EVAL_SEED_OFFSET - 10) == EVAL_SEED_OFFSET - 1
+    with pytest.raises(ConfigError, match="would reach the evaluation split"):
+        episode_seed("train", 10, EVAL_SEED_OFFSET - 10)
+    # A negative eval base seed would land evaluation episodes on training seeds 0, 1, ...
+    with pytest.raises(ConfigError, match="base seed must be an integer >= 0, got -1000000"):
+        episode_seed("eval", 0, -EVAL_SEED_OFFSET)
+    with pytest.raises(ConfigError, match="episode index"):
+        episode_seed("train", -1, 5)
+
+
+def test_reset_refuses_a_negative_seed_with_a_clear_error(sims):
+    with pytest.raises(ConfigError, match="seed must be an integer >= 0, got -3"):
+        sims["touch_cube"].reset("touch_cube", -3)
 
 
 def test_time_limits_convert_to_control_ticks():
@@ -127,3 +146,27 @@ def test_gripper_holds_a_lifted_cube():
     # Control: opening the jaws before lifting leaves the cube on the table.
     z_cube_open, _ = _grasp_and_lift(GRIPPER_OPEN)
     assert z_cube_open == pytest.approx(CUBE_HALF, abs=0.003)
+
+
+def _put(sim: KochSim, name: str, pos, quat) -> None:
+    adr = sim.model.joint(f"{name}_free").qposadr[0]
+    sim.data.qpos[adr : adr + 3] = pos
+    sim.data.qpos[adr + 3 : adr + 7] = quat
+
+
+def test_a_cube_beside_a_tipped_over_block_is_not_a_stack(sims):
+    sim = sims["stack_cube"]
+    sim.reset("stack_cube", 3)
+    # The block knocked onto its long side: its local z now points along world -y, its top face looks sideways.
+    tipped = [math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0]
+    _put(sim, "block", [0.0, 0.15, BLOCK_HALF[1]], tipped)
+    # The cube on the table next to it, 3 cm from the block's centre along that local z.
+    _put(sim, "cube", [0.0, 0.15 - BLOCK_HALF[2] - CUBE_HALF, CUBE_HALF], [1.0, 0.0, 0.0, 0.0])
+    sim.set_joint_positions(np.zeros(6))
+    sim.step(0.3)
+    assert not get_task("stack_cube").success(sim)
+    # The cube resting on the tipped block's face that now looks up is on top of the block.
+    _put(sim, "cube", [0.0, 0.15, 2 * BLOCK_HALF[1] + CUBE_HALF + 0.001], [1.0, 0.0, 0.0, 0.0])
+    sim.set_joint_positions(np.zeros(6))
+    sim.step(0.3)
+    assert get_task("stack_cube").success(sim)

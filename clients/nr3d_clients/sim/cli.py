@@ -1,7 +1,10 @@
 """``nr3d-sim``: the simulated Koch-style arm's command line (``record``, ``eval``, ``demo``; registered below).
 
 nr3d-sim record --task stack_cube --episodes 50 --out data/stack [--seed 0] [--image-size 96x128]
-                [--fov 45] [--cameras front,top] [--depth] [--png] [--drive can|pd] [--overwrite]
+                [--fov 45] [--cameras front,top] [--depth] [--png] [--drive can|pd] [--max-attempts N]
+                [--overwrite] [--quiet]
+
+Exit codes: 0 done, 1 fewer episodes saved than asked (record), 2 bad input, 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -128,6 +131,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Nr3dError as e:
         print(f"nr3d-sim {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl-C: the commands' finally blocks have already closed the sim, the CAN bus and the service.
+        note = " (a dataset is only written once recording completes: nothing was written to --out)"
+        print(
+            f"nr3d-sim {args.command}: interrupted{note if args.command == 'record' else ''}", file=sys.stderr
+        )
+        return 130
 
 
 if __name__ == "__main__":

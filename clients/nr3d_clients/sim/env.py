@@ -31,6 +31,23 @@ from nr3d_clients.sim.arm_model import (
 from nr3d_serve.errors import ConfigError, InputError
 from nr3d_serve.spec import intrinsics_from_fov
 
+MAX_IMAGE_SIZE = (960, 1280)  # the model's offscreen framebuffer (offheight, offwidth)
+
+
+def _check_size(size: tuple[int, int]) -> tuple[int, int]:
+    """(H, W) as ints within 8..960 x 8..1280 (what the offscreen framebuffer holds), else ConfigError."""
+    try:
+        h, w = size
+    except (TypeError, ValueError):
+        raise ConfigError(f"image size must be (height, width), got {size!r}") from None
+    ok = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (h, w))
+    if not (ok and 8 <= h <= MAX_IMAGE_SIZE[0] and 8 <= w <= MAX_IMAGE_SIZE[1]):
+        raise ConfigError(
+            f"image size must be HxW integers within 8..{MAX_IMAGE_SIZE[0]} x 8..{MAX_IMAGE_SIZE[1]},"
+            f" got {size!r}"
+        )
+    return int(h), int(w)
+
 
 @runtime_checkable
 class TorqueSource(Protocol):
@@ -107,9 +124,7 @@ class KochSim:
         seed: int = 0,
         shadows: bool = False,
     ) -> None:
-        h, w = image_size
-        if not (isinstance(h, int) and isinstance(w, int) and 8 <= h <= 960 and 8 <= w <= 1280):
-            raise ConfigError(f"image size must be HxW integers within 8..960 x 8..1280, got {image_size!r}")
+        h, w = _check_size(image_size)
         if fovy_deg is not None:
             if not (0.0 < fovy_deg < 180.0):
                 raise ConfigError(f"field of view must be in (0, 180) degrees, got {fovy_deg}")
@@ -133,6 +148,8 @@ class KochSim:
         from nr3d_clients.sim.tasks import get_task  # tasks import this module
 
         t = get_task(task or self.task_name)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError(f"reset: the layout seed must be an integer >= 0, got {seed!r}")
         with self.lock:
             if t.objects not in self._models:
                 self._models[t.objects] = load_model(
@@ -214,6 +231,12 @@ class KochSim:
 
     def set_joint_positions(self, q: np.ndarray) -> None:
         """Teleport the arm (tests, IK scratch); velocities are zeroed."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q)):
+            # MuJoCo's collision code crashes the process (SIGSEGV) on a non-finite pose: refuse it here.
+            raise InputError(
+                f"set_joint_positions: expected {len(JOINT_NAMES)} finite joint angles (rad), got {q}"
+            )
         with self.lock:
             self.data.qpos[self._qadr] = q
             self.data.qvel[self._vadr] = 0.0
@@ -267,9 +290,15 @@ class KochSim:
                 return c
         raise InputError(f"unknown camera {name!r}; this sim has {self.camera_names}")
 
+    def _size(self, height: int | None, width: int | None) -> tuple[int, int]:
+        """An explicit render size (None: the sim's ``image_size``), checked like the constructor's."""
+        h = self.image_size[0] if height is None else height
+        w = self.image_size[1] if width is None else width
+        return _check_size((h, w))
+
     def intrinsics(self, cam: str, height: int | None = None, width: int | None = None) -> np.ndarray:
         """Exact pinhole matrix of a MuJoCo camera: f = H / (2 tan(fovy / 2)), principal point at the centre."""
-        h, w = height or self.image_size[0], width or self.image_size[1]
+        h, w = self._size(height, width)
         return intrinsics_from_fov(h, w, self._camera(cam).fovy_deg)
 
     def _renderer(self, height: int, width: int) -> mujoco.Renderer:
@@ -287,7 +316,7 @@ class KochSim:
     def render(self, cam: str, height: int | None = None, width: int | None = None) -> np.ndarray:
         """RGB uint8 (H, W, 3), row 0 at the top of the image (mujoco.Renderer flips the GL buffer)."""
         self._camera(cam)
-        h, w = height or self.image_size[0], width or self.image_size[1]
+        h, w = self._size(height, width)
         with self.lock:
             r = self._renderer(h, w)
             r.disable_depth_rendering()
@@ -297,7 +326,7 @@ class KochSim:
     def render_depth(self, cam: str, height: int | None = None, width: int | None = None) -> np.ndarray:
         """Depth float32 (H, W) in metres along the optical axis (z-depth, not ray length)."""
         self._camera(cam)
-        h, w = height or self.image_size[0], width or self.image_size[1]
+        h, w = self._size(height, width)
         with self.lock:
             r = self._renderer(h, w)
             r.enable_depth_rendering()

@@ -51,6 +51,10 @@ class EvalConfig:
             raise ConfigError(f"eval: time_limit_s must be > 0, got {self.time_limit_s!r}")
         if self.merge not in MERGE_MODES:
             raise ConfigError(f"eval: merge must be one of {MERGE_MODES}, got {self.merge!r}")
+        try:  # a negative seed would land evaluation layouts on training seeds (or crash numpy mid-run)
+            eval_seed(self.seed, self.episodes - 1)
+        except ConfigError as e:
+            raise ConfigError(f"eval: --seed: {e}") from None
 
     def executor_config(self) -> ExecutorConfig:
         return ExecutorConfig(

@@ -64,7 +64,14 @@ class RecordConfig:
             raise ConfigError(f"cameras must be unique and non-empty, got {self.cameras!r}")
         if self.max_attempts is not None and self.max_attempts < self.episodes:
             raise ConfigError(f"max_attempts={self.max_attempts} is below episodes={self.episodes}")
-        episode_seed(self.split, 0, self.seed)  # validates the split name
+        # Validates the split name and that every seed an attempt may use stays inside its split's range.
+        episode_seed(self.split, 0, self.seed)
+        episode_seed(self.split, self.attempt_limit - 1, self.seed)
+
+    @property
+    def attempt_limit(self) -> int:
+        """How many seeds ``record`` tries at most: ``max_attempts``, or 2 * episodes + 5."""
+        return self.max_attempts if self.max_attempts is not None else 2 * self.episodes + 5
 
 
 @dataclass
@@ -196,22 +203,31 @@ def record(cfg: RecordConfig, progress: bool = True) -> RecordResult:
     drive: CanDrive | PDDrive = CanDrive(sim) if cfg.drive == "can" else PDDrive(sim)
     h, w = cfg.image_size
     result = RecordResult(Path(cfg.out), 0, 0)
-    max_attempts = cfg.max_attempts or 2 * cfg.episodes + 5
+    max_attempts = cfg.attempt_limit
     try:
-        with LeRobotWriter(
-            cfg.out,
-            fps=CONTROL_HZ,
-            robot_type="koch_sim",
-            cameras=cfg.cameras,
-            image_size=(h, w),
-            state_names=JOINT_NAMES,
-            action_names=JOINT_NAMES,
-            intrinsics={c: sim.intrinsics(c) for c in cfg.cameras},
-            video=cfg.video,
-            depth_cameras=cfg.cameras if cfg.depth else (),
-            action_kinds=("continuous",) * len(JOINT_NAMES),
-            overwrite=cfg.overwrite,
-        ) as writer:
+        try:
+            writer = LeRobotWriter(
+                cfg.out,
+                fps=CONTROL_HZ,
+                robot_type="koch_sim",
+                cameras=cfg.cameras,
+                image_size=(h, w),
+                state_names=JOINT_NAMES,
+                action_names=JOINT_NAMES,
+                intrinsics={c: sim.intrinsics(c) for c in cfg.cameras},
+                video=cfg.video,
+                depth_cameras=cfg.cameras if cfg.depth else (),
+                action_kinds=("continuous",) * len(JOINT_NAMES),
+                overwrite=cfg.overwrite,
+            )
+        except OSError as e:  # e.g. --out below a regular file, or in a directory that cannot be written
+            blocker = next((a for a in Path(cfg.out).parents if a.exists() and not a.is_dir()), None)
+            why = f"{str(blocker)!r} is a file, not a directory" if blocker is not None else str(e)
+            raise ConfigError(
+                f"cannot create the dataset at --out {str(cfg.out)!r}: {why}; expected a path in a writable"
+                " directory"
+            ) from e
+        with writer:
             ep_frames = [0]
 
             def on_frame(state: np.ndarray, action: np.ndarray) -> None:

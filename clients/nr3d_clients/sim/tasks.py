@@ -8,8 +8,9 @@ world +y), r within 0.08-0.15 m and a within 40-140 deg: the region a top-down g
 0.11 m upper arm and 0.10 m forearm while lifting 7 cm above the table.
 
 Train / eval split ("unseen positions"): every episode's poses come from ``np.random.default_rng(seed)``;
-``episode_seed("train", i, base)`` = base + i and ``episode_seed("eval", i, base)`` = EVAL_SEED_OFFSET + base + i, so
-as long as fewer than EVAL_SEED_OFFSET training episodes are recorded the evaluation layouts were never seen.
+``episode_seed("train", i, base)`` = base + i and ``episode_seed("eval", i, base)`` = EVAL_SEED_OFFSET + base + i, with
+base, i >= 0 and training seeds kept below EVAL_SEED_OFFSET (ConfigError otherwise), so the evaluation layouts were
+never seen in training.
 """
 
 from __future__ import annotations
@@ -46,12 +47,26 @@ STACK_Z_TOL = 0.006  # m, cube centre height above the block top vs one cube hal
 
 
 def episode_seed(split: str, index: int, base_seed: int = 0) -> int:
-    """The seed of episode ``index``: training and evaluation draw from disjoint seed ranges."""
-    if split == "train":
-        return base_seed + index
+    """The seed of episode ``index``: training and evaluation draw from disjoint seed ranges.
+
+    Training seeds are ``base_seed + index`` in [0, EVAL_SEED_OFFSET), evaluation seeds EVAL_SEED_OFFSET +
+    ``base_seed + index``; a base seed or index that would leave its range (negative, or a training seed reaching
+    the evaluation range) raises ConfigError instead of silently sharing layouts between the splits.
+    """
+    if split not in ("train", "eval"):
+        raise ConfigError(f"split must be 'train' or 'eval', got {split!r}")
+    for label, v in (("base seed", base_seed), ("episode index", index)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ConfigError(f"{label} must be an integer >= 0, got {v!r}")
+    seed = int(base_seed) + int(index)
     if split == "eval":
-        return EVAL_SEED_OFFSET + base_seed + index
-    raise ConfigError(f"split must be 'train' or 'eval', got {split!r}")
+        return EVAL_SEED_OFFSET + seed
+    if seed >= EVAL_SEED_OFFSET:
+        raise ConfigError(
+            f"training seed {seed} (base seed {base_seed} + episode {index}) would reach the evaluation split"
+            f" (seeds >= {EVAL_SEED_OFFSET}); training base seed + attempts must stay below {EVAL_SEED_OFFSET}"
+        )
+    return seed
 
 
 BASE_HALF = 0.045  # the arm's base plate is a 9 cm square at the world origin
@@ -157,9 +172,14 @@ def _stack_success(sim: KochSim) -> bool:
     block, bq = sim.object_pose("block")
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, bq)
-    local = rot.reshape(3, 3).T @ (cube - block)  # cube centre in the block's frame
-    on_top = abs(local[2] - (BLOCK_HALF[2] + CUBE_HALF)) < STACK_Z_TOL
-    inside = abs(local[0]) < BLOCK_HALF[0] and abs(local[1]) < BLOCK_HALF[1]
+    rot = rot.reshape(3, 3)
+    local = rot.T @ (cube - block)  # cube centre in the block's frame
+    # The block's top face is the one facing world up (a tipped-over block's local z is horizontal): the cube must
+    # sit above that face, not beside the block on the table.
+    up = int(np.argmax(np.abs(rot[2])))
+    height = math.copysign(1.0, rot[2, up]) * local[up]
+    on_top = abs(height - (BLOCK_HALF[up] + CUBE_HALF)) < STACK_Z_TOL
+    inside = all(abs(local[i]) < BLOCK_HALF[i] for i in range(3) if i != up)
     return bool(on_top and inside and not _gripper_touches(sim, "cube"))
 
 
