@@ -170,3 +170,32 @@ def test_a_cube_beside_a_tipped_over_block_is_not_a_stack(sims):
     sim.set_joint_positions(np.zeros(6))
     sim.step(0.3)
     assert get_task("stack_cube").success(sim)
+
+
+def test_success_is_judged_on_one_physics_state(sims, monkeypatch):
+    """The real-time runner steps the sim in its own thread: a step must not land between the success check's
+    reads (cube pose, block pose, contacts), or the check mixes two physics states."""
+    import threading
+
+    sim = sims["stack_cube"]
+    sim.reset("stack_cube", 3)
+    t_before = sim.clock()
+    stepped_inside: list[bool] = []
+    physics: list[threading.Thread] = []
+    real_pose = sim.object_pose
+
+    def pose_then_let_physics_run(name: str):
+        out = real_pose(name)
+        if not stepped_inside:  # after the check's first read, a physics thread tries to step
+            t = threading.Thread(target=sim.step, args=(0.01,))
+            t.start()
+            t.join(0.3)
+            stepped_inside.append(not t.is_alive())
+            physics.append(t)
+        return out
+
+    monkeypatch.setattr(sim, "object_pose", pose_then_let_physics_run)
+    assert get_task("stack_cube").success(sim) is False
+    physics[0].join(5)
+    assert stepped_inside == [False]  # the step waited for the whole check
+    assert sim.clock() > t_before  # ... and then ran

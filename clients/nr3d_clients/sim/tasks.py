@@ -207,7 +207,10 @@ class Task:
         return self.place(sim, rng)
 
     def success(self, sim: KochSim) -> bool:
-        return bool(self.check(sim))
+        """Whether the episode succeeded, judged on one physics state: the check's several reads (poses,
+        contacts) hold the sim's lock together, so a physics thread stepping the sim cannot step in between."""
+        with sim.lock:
+            return bool(self.check(sim))
 
     def max_ticks(self, control_hz: float = CONTROL_HZ) -> int:
         return math.ceil(self.time_limit_s * control_hz)
