@@ -27,6 +27,7 @@ from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
 
 CAMS = ("front", "wrist")
 BODY_LIMIT = 200_000
+PIXEL_LIMIT = 100 * 100  # the module server's NR3D_MAX_IMAGE_PIXELS
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +38,7 @@ def server(models: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) ->
         "NR3D_MAX_BODY_BYTES": str(BODY_LIMIT),
         "NR3D_MAX_BATCH": "8",
         "NR3D_BATCH_WINDOW_MS": "2",
+        "NR3D_MAX_IMAGE_PIXELS": str(PIXEL_LIMIT),
     }
     with running_server(env, tmp_path_factory.mktemp("http") / "server.log") as srv:
         yield srv
@@ -158,6 +160,12 @@ def _bad_requests() -> list[tuple[str, dict, int, str]]:
         ),
         ("truncated jpeg", _replace_file(good, "front", trunc[: len(trunc) // 2]), 422, "truncated"),
         ("bomb png", _replace_file(good, "front", png_claiming(50000, 50000)), 422, "over the limit"),
+        (  # a real image, just over this service's NR3D_MAX_IMAGE_PIXELS (the test images are 48x80)
+            "over NR3D_MAX_IMAGE_PIXELS",
+            _replace_file(good, "front", encode_image(rgb(1, 100, 101), "front", "png").data),
+            422,
+            f"over the limit of {PIXEL_LIMIT}",
+        ),
         ("unknown camera", form(1, cams=("front", "wrist", "top")), 422, "unknown ['top']"),
         ("missing camera", form(1, cams=("front",), intr={"front": K()}), 422, "missing ['wrist']"),
         ("state length", form(1, state=[1, 2, 3]), 422, "state has 3 values, the policy expects 6"),
