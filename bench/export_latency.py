@@ -4,7 +4,8 @@
     python bench/export_latency.py --config tiny --int8-study      # also time every int8 recipe
 
 Builds an untrained policy from the named config (or takes --ckpt), exports it with nr3d-export's library
-function (verified), calibrates int8 on a small synthetic LeRobot dataset at the model's input size, then times
+function (verified), calibrates int8 on a small synthetic LeRobot dataset at the model's input size (or on
+--data's frames), then times
 batch-1 inference. Also times a large fp32 matmul to give the attainable GFLOP/s of this machine, and counts the
 graph's FLOPs (Conv/MatMul/Gemm from onnx shape inference). Prints ONE JSON object.
 """
@@ -55,6 +56,7 @@ STUDY: tuple[Int8Recipe, ...] = (
     DEFAULT_RECIPE,  # qop_cmg_pc_u8_rr: 7-bit weights
     Int8Recipe("qop_cmg_pc_u8", reduce_range=False),  # full-range weights: saturates without VNNI
     Int8Recipe("qop_all_ops_pc_u8", op_types=None),
+    Int8Recipe("qop_conv_only_pc_u8_rr", op_types=("Conv",)),  # the transformer's MatMul/Gemm stay fp32
 )
 
 
@@ -76,6 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", default="tiny", help="named config (tiny, resnet18_224, tiny_diffusion, ...)")
     p.add_argument("--ckpt", type=Path, help="an existing checkpoint instead of an untrained policy")
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="LeRobot dataset whose frames calibrate int8 and feed the timing (default: a small synthetic one;"
+        " a --ckpt trained on another dataset needs its own, for the state names)",
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--calib-samples", type=int, default=16)
@@ -117,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         export_s = time.perf_counter() - t0
         spec = res.spec
         h, w = spec.cameras[0].height, spec.cameras[0].width
-        data = write_synthetic_dataset(
+        data = args.data or write_synthetic_dataset(
             tmp / "data", episodes=2, frames=12, cameras=spec.camera_names, image_size=(h, w)
         )
         calib = dataset_feeds(data, spec, args.calib_samples)

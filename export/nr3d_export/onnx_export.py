@@ -39,6 +39,12 @@ from .fileio import StagedFiles, dir_write_problem
 from .onnx_graph import DEFAULT_OPSET, add_missing_input, compose_diffusion, torch_to_onnx
 from .onnx_verify import PARITY_TOL, Feeds, ParityReport, check_model, make_session, parity
 
+INT8_OPS = (
+    "Conv",
+    "MatMul",
+    "Gemm",
+)  # what --int8 may quantise; nr3d_export.quantize.DEFAULT_RECIPE's op_types
+
 ONNX_FORMAT_VERSION = "1"
 META_FORMAT = "nr3d.format_version"
 META_SPEC = "nr3d.spec"
@@ -58,6 +64,7 @@ class ExportOptions:
     int8: bool = False
     calib: Path | None = None  # LeRobot v3 dataset for int8 calibration
     calib_samples: int = 32
+    int8_ops: tuple[str, ...] = INT8_OPS  # operator types --int8 quantises (the others stay fp32)
     triton: Path | None = None  # model repository root
     triton_name: str | None = None
     triton_max_batch: int = 8
@@ -72,6 +79,11 @@ class ExportOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or v < (0 if name == "random_samples" else 1):
                 raise ConfigError(f"export option {name} must be a positive integer, got {v!r}")
+        ops = tuple(self.int8_ops)
+        if not ops or len(set(ops)) != len(ops) or not set(ops) <= set(INT8_OPS):
+            raise ConfigError(
+                f"--int8-ops must name one or more of {list(INT8_OPS)} once each, got {list(ops)}"
+            )
         if not (7 <= self.opset <= 20):
             raise ConfigError(f"opset must be in 7..20 (17 is the tested default), got {self.opset}")
         if not (self.tol > 0):
@@ -426,12 +438,17 @@ def export_policy(
     files: list[tuple[Path, bytes]] = []
     int8_bytes = None
     if opts.int8:
-        from .quantize import quantize_for_export
+        from .quantize import quantize_for_export, recipe_for_ops
 
         fp32_for_calib = model.SerializeToString()
         calib = dataset_feeds(opts.calib, spec, opts.calib_samples, opts.seed)
         int8_bytes, figures = quantize_for_export(
-            fp32_for_calib, calib, action_kinds=spec.action_kinds, threads=opts.threads, log=log
+            fp32_for_calib,
+            calib,
+            action_kinds=spec.action_kinds,
+            recipe=recipe_for_ops(opts.int8_ops),
+            threads=opts.threads,
+            log=log,
         )
         info["int8"] = figures
         result.int8 = figures
@@ -570,6 +587,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--calib-samples", type=int, default=32, help="calibration frames (default 32)")
     p.add_argument(
+        "--int8-ops",
+        default=",".join(INT8_OPS),
+        help="comma-separated operator types --int8 quantises, from"
+        f" {','.join(INT8_OPS)} (default all three); 'Conv' keeps the transformer's MatMul/Gemm in fp32, about"
+        " half the action error for less speed-up (docs/export.md)",
+    )
+    p.add_argument(
         "--triton", type=Path, metavar="DIR", help="also write a Triton model repository under DIR"
     )
     p.add_argument("--triton-name", help="model name in the Triton repository (default: output file stem)")
@@ -595,6 +619,7 @@ def main(argv: list[str] | None = None) -> int:
             int8=args.int8,
             calib=args.calib,
             calib_samples=args.calib_samples,
+            int8_ops=tuple(o.strip() for o in args.int8_ops.split(",") if o.strip()),
             triton=args.triton,
             triton_name=args.triton_name,
             triton_max_batch=args.max_batch,

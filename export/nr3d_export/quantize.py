@@ -14,6 +14,7 @@ TensorRT targets.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import tempfile
 import time
@@ -72,6 +73,16 @@ class Int8Recipe:
 
 
 DEFAULT_RECIPE = Int8Recipe()
+
+
+def recipe_for_ops(op_types: Sequence[str]) -> Int8Recipe:
+    """The default recipe quantising only ``op_types`` (``nr3d-export --int8-ops``); its name says which, e.g.
+    ``qop_conv_pc_u8_rr`` for Conv alone."""
+    ops = tuple(op_types)
+    if set(ops) == set(DEFAULT_RECIPE.op_types or ()):
+        return DEFAULT_RECIPE
+    tag = "".join(o[0].lower() for o in ops) if len(ops) > 1 else ops[0].lower()
+    return dataclasses.replace(DEFAULT_RECIPE, name=f"qop_{tag}_pc_u8_rr", op_types=ops)
 
 
 class FeedsReader(CalibrationDataReader):

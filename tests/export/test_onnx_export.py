@@ -235,6 +235,28 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
         assert err.max() <= 0.10 * action_std, err.max()
 
 
+def test_int8_ops_keeps_the_other_operator_types_in_fp32(
+    checkpoint: Path, dataset: Path, tmp_path: Path
+) -> None:
+    quantised_matmul = {"QLinearMatMul", "MatMulInteger"}
+    outs = {}
+    for ops in ("Conv,MatMul,Gemm", "Conv"):
+        out = tmp_path / f"{ops.replace(',', '_')}.onnx"
+        args = [str(checkpoint), "-o", str(out), "--no-verify", "--int8", "--calib", str(dataset)]
+        assert main([*args, "--calib-samples", "4", "--int8-ops", ops]) == 0
+        int8 = onnx.load(str(out.with_suffix(".int8.onnx")))
+        meta = {p.key: p.value for p in int8.metadata_props}
+        recipe = PolicySpec.from_json(meta["nr3d.spec"]).extra["int8"]["recipe"]
+        outs[ops] = ({n.op_type for n in int8.graph.node}, recipe)
+    (all_ops, all_recipe), (conv_ops, conv_recipe) = outs["Conv,MatMul,Gemm"], outs["Conv"]
+    assert all_ops & quantised_matmul and all_recipe["name"] == "qop_cmg_pc_u8_rr"  # the default
+    assert "QLinearConv" in conv_ops and not conv_ops & quantised_matmul and "MatMul" in conv_ops
+    assert conv_recipe["name"] == "qop_conv_pc_u8_rr" and conv_recipe["op_types"] == ["Conv"]
+    bad = [str(checkpoint), "-o", str(tmp_path / "bad.onnx"), "--int8", "--calib", str(dataset)]
+    assert main([*bad, "--int8-ops", "Conv,Softmax"]) == 2
+    assert not (tmp_path / "bad.onnx").exists()
+
+
 def test_triton_repository(checkpoint: Path, tmp_path: Path) -> None:
     rc = main([str(checkpoint), "--no-verify", "--triton", str(tmp_path / "repo"), "--triton-name", "arm"])
     assert rc == 0

@@ -1,0 +1,184 @@
+"""Which int8 recipe keeps a trained policy's closed-loop success: action error on held-out frames, then lockstep
+episodes for the recipes asked for, on the same eval-split seeds as the fp32 model.
+
+    python experiments/int8_recipes.py --model runs/paper_claim_long/onnx/place_in_bin/fused.onnx \\
+        --data runs/paper_claim/data/place_in_bin --task place_in_bin --eval default,minmax256 --episodes 100
+
+Each recipe is the exporter's default (``nr3d_export.quantize.DEFAULT_RECIPE``) with one change, calibrated on
+frames spread over the dataset (``--calib-frames`` of them, the exporter's ``--calib-samples``); its action error
+against fp32 is measured on ``--error-frames`` other frames (the calibration frames are excluded). The fp32
+lockstep result is read from ``--fp32-eval`` (a paper_claim eval record with per-episode rows) when given, else
+run. Writes one JSON object (``--out``) and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _paper_claim() -> Any:
+    spec = importlib.util.spec_from_file_location("paper_claim", REPO / "experiments" / "paper_claim.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["paper_claim"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def recipes(base: Any, calib_frames: int) -> dict[str, tuple[Any, int]]:
+    """Name -> (recipe, calibration frames): the default and one change each."""
+    r = dataclasses.replace
+    return {
+        "default": (base, calib_frames),
+        "minmax256": (r(base, name=f"{base.name}_256"), 256),
+        "percentile256": (r(base, name=f"{base.name}_pct", calibrate="percentile"), 256),
+        "entropy256": (r(base, name=f"{base.name}_ent", calibrate="entropy"), 256),
+        "rgb_stem_fp32": (r(base, name=f"{base.name}_stem", exclude_first_conv=True), calib_frames),
+        "conv_only": (r(base, name=f"{base.name}_conv", op_types=("Conv",)), calib_frames),
+    }
+
+
+class Frames:
+    """Every frame of the dataset decoded once, as the exporter would feed it; ``grid(n)`` are the ``n`` evenly
+    spaced frames that ``nr3d-export --calib-samples n`` calibrates on (``dataset_observations``)."""
+
+    def __init__(self, data: Path, spec: Any) -> None:
+        from nr3d_export.data.lerobot import LeRobotDataset
+        from nr3d_export.onnx_data import dataset_observations
+
+        self.n = LeRobotDataset(data).num_frames
+        fov = (spec.extra.get("config") or {}).get("policy", {}).get("fov_deg")
+        self.obs = dataset_observations(data, spec, self.n, fov_deg=fov)
+
+    def grid(self, n: int) -> np.ndarray:
+        return np.unique(np.linspace(0, self.n - 1, min(n, self.n)).round().astype(int))
+
+    def feeds(self, idx: np.ndarray, batch: int = 8) -> list[dict[str, np.ndarray]]:
+        return [{k: v[idx[i : i + batch]] for k, v in self.obs.items()} for i in range(0, len(idx), batch)]
+
+    def held_out(self, calib_sizes: set[int], n_err: int) -> np.ndarray:
+        """``n_err`` frames spread over the dataset, none of them a calibration frame of any recipe."""
+        calib = set().union(*(set(self.grid(n).tolist()) for n in calib_sizes))
+        rest = np.array([i for i in range(self.n) if i not in calib])
+        return rest[np.unique(np.linspace(0, len(rest) - 1, min(n_err, len(rest))).round().astype(int))]
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> dict[str, Any]:
+    """Exact two-sided McNemar test on paired outcomes (the same seeds)."""
+    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
+    n = only_a + only_b
+    k = min(only_a, only_b)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+    return {"fp32_only": only_a, "int8_only": only_b, "p_two_sided": round(p, 4)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, required=True, help="the fp32 ONNX policy")
+    p.add_argument(
+        "--data", type=Path, required=True, help="LeRobot dataset for calibration and error frames"
+    )
+    p.add_argument("--task", required=True)
+    p.add_argument("--calib-frames", type=int, default=32, help="calibration frames of the default recipe")
+    p.add_argument("--error-frames", type=int, default=256)
+    p.add_argument("--recipes", default="all", help="comma-separated names, or all")
+    p.add_argument("--eval", default="", help="comma-separated recipe names to run closed loop")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--fp32-eval", type=Path, help="paper_claim eval record of the fp32 model (with rows)")
+    p.add_argument("--keep", type=Path, help="directory to keep the int8 models in (default: a temp dir)")
+    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    args = p.parse_args(argv)
+
+    from nr3d_export.onnx_export import read_spec
+    from nr3d_export.quantize import DEFAULT_RECIPE, action_error, quantize
+
+    fp32 = args.model.read_bytes()
+    spec = read_spec(args.model)
+    if spec.head == "diffusion":
+        p.error("this study feeds ACT policies (a diffusion policy's graph also takes the sampler's noise)")
+    table = recipes(DEFAULT_RECIPE, args.calib_frames)
+    names = list(table) if args.recipes == "all" else args.recipes.split(",")
+    to_eval = [n for n in args.eval.split(",") if n]
+    unknown = sorted(set(names + to_eval) - set(table))
+    if unknown:
+        p.error(f"unknown recipes {unknown}; known: {list(table)}")
+    frames = Frames(args.data, spec)
+    err_feeds = frames.feeds(frames.held_out({table[n][1] for n in names + to_eval}, args.error_frames))
+    out: dict[str, Any] = {
+        "model": str(args.model),
+        "task": args.task,
+        "error_frames": sum(len(f["images"]) for f in err_feeds),
+        "recipes": {},
+    }
+    keep = args.keep or Path(tempfile.mkdtemp(prefix="nr3d-int8-recipes-"))
+    keep.mkdir(parents=True, exist_ok=True)
+    pc = _paper_claim() if to_eval else None
+    fp32_rows: list[bool] | None = None
+    if to_eval:
+        if args.fp32_eval:
+            rec = json.loads(args.fp32_eval.read_text())
+            fp32_rows = [r["success"] for r in rec["rows"]][: args.episodes]
+            out["fp32"] = {
+                "successes": sum(fp32_rows),
+                "episodes": len(fp32_rows),
+                "from": str(args.fp32_eval),
+            }
+        else:
+            res = pc.lockstep_eval(args.model, args.task, args.episodes)
+            fp32_rows = [r["success"] for r in res["rows"]]
+            out["fp32"] = {
+                "successes": res["successes"],
+                "episodes": res["episodes"],
+                "wall_s": res["wall_s"],
+            }
+    for name in names + [n for n in to_eval if n not in names]:
+        recipe, n_calib = table[name]
+        t0 = time.perf_counter()
+        calib = frames.feeds(frames.grid(n_calib), batch=4)
+        int8 = quantize(fp32, calib, recipe, log=lambda m: print(m, file=sys.stderr))
+        err = action_error(fp32, int8, err_feeds, spec.action_kinds)
+        path = keep / f"{name}.int8.onnx"
+        path.write_bytes(int8)
+        row: dict[str, Any] = {
+            "calib_frames": sum(len(f["images"]) for f in calib),
+            "recipe": {k: v for k, v in dataclasses.asdict(recipe).items() if k != "extra"},
+            "action_error_max": round(err["max"], 5),
+            "action_error_mean": round(err["mean"], 5),
+            "binary_flip_rate": round(err["binary_flip_rate"], 5),
+            "quantise_s": round(time.perf_counter() - t0, 1),
+        }
+        print(f"{name}: {json.dumps(row)}", file=sys.stderr, flush=True)
+        if name in to_eval:
+            res = pc.lockstep_eval(path, args.task, args.episodes)
+            rows = [r["success"] for r in res["rows"]]
+            row["closed_loop"] = {
+                "successes": res["successes"],
+                "episodes": res["episodes"],
+                "wall_s": res["wall_s"],
+                "seeds": [r["seed"] for r in res["rows"]],
+                "success_per_episode": rows,
+                **(mcnemar(fp32_rows, rows) if fp32_rows is not None else {}),
+            }
+        out["recipes"][name] = row
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
