@@ -8,7 +8,8 @@ Each recipe is the exporter's default (``nr3d_export.quantize.DEFAULT_RECIPE``) 
 frames spread over the dataset (``--calib-frames`` of them, the exporter's ``--calib-samples``); its action error
 against fp32 is measured on ``--error-frames`` other frames (the calibration frames are excluded). The fp32
 lockstep result is read from ``--fp32-eval`` (a paper_claim eval record with per-episode rows) when given, else
-run. Writes one JSON object (``--out``) and prints it.
+run; a record made with other simulator or bridge code does not pair (the bridge's torque bound alone changed
+29 of 100 outcomes of the policy above). Writes one JSON object (``--out``) and prints it.
 """
 
 from __future__ import annotations

@@ -178,3 +178,51 @@ def test_the_longer_section_sets_int8_against_fp32_on_the_same_episodes(pc):
     text = "\n".join(pc.int8_lines(results, ["place_in_bin"]))
     assert "| place_in_bin | **0.50** (2/4;" in text and "| +0.00 | 1 / 1 |" in text
     assert pc.int8_lines({k: v for k, v in results.items() if k[1] != "fused.int8"}, ["place_in_bin"]) == []
+
+
+def _int8_recipes():
+    spec = importlib.util.spec_from_file_location("int8_recipes", REPO / "experiments" / "int8_recipes.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_mcnemar_of_paired_outcomes() -> None:
+    mc = _int8_recipes().mcnemar
+    assert mc([True] * 5 + [False] * 5, [True] * 5 + [False] * 5) == {
+        "fp32_only": 0,
+        "int8_only": 0,
+        "p_two_sided": 1.0,
+    }
+    # 3 discordant pairs all one way: p = 2 * (1/2)^3
+    assert mc([True, True, True, False], [False, False, False, False])["p_two_sided"] == 0.25
+    assert mc([True] * 18 + [False] * 11, [False] * 18 + [True] * 11)["p_two_sided"] == pytest.approx(
+        0.2649, abs=1e-4
+    )
+
+
+def test_int8_recipe_records_agree_with_their_rows_and_the_docs() -> None:
+    """docs/export.md's closed-loop table is written from these records: every figure there is one of theirs."""
+    d = REPO / "experiments" / "records" / "int8_recipes" / "place_in_bin_long"
+    fp32 = json.loads((d / "fp32.json").read_text())
+    base = [r["success"] for r in fp32["rows"]]
+    assert fp32["successes"] == sum(base) and len(base) == fp32["episodes"] == 100
+    doc = (REPO / "docs" / "export.md").read_text()
+    mc = _int8_recipes().mcnemar
+    for name in ("default", "conv_only", "percentile256"):
+        rec = json.loads((d / f"{name}.json").read_text())
+        c = rec["recipes"][name]["closed_loop"]
+        assert c["seeds"] == [row["seed"] for row in fp32["rows"]]  # paired: the same layouts
+        assert c["successes"] == sum(c["success_per_episode"])
+        pair = mc(base, c["success_per_episode"])
+        assert {k: c[k] for k in pair} == pair
+        row = f"| **{c['successes']}** | {pair['fp32_only']} / {pair['int8_only']} |"
+        assert row in doc, row
+    # the error column: one run over every recipe, on one set of held-out frames
+    errs = json.loads((d / "action_errors.json").read_text())["recipes"]
+    assert set(errs) >= {"default", "conv_only", "percentile256", "minmax256", "entropy256", "rgb_stem_fp32"}
+    plain = doc.replace("**", "")
+    for e in errs.values():
+        assert (
+            f"| {e['calib_frames']} | {e['action_error_max']:.3f} / {e['action_error_mean']:.4f} |" in plain
+        )
