@@ -483,12 +483,14 @@ def test_zenoh_targets_garbage_and_estop_on_loopback():
             goal = Q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
             target_pub = executor.declare_publisher("nr3d/r1/target")
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and abs(arm.q[0] - goal[0]) > 0.02:
+            settled = 0  # consecutive checks at the goal: reached and held, not passing through it
+            while time.monotonic() < deadline and settled < 10:
                 msg = protocol.JointsMessage("r1", protocol.now_ns(), NAMES[::-1], goal[::-1].copy())
                 target_pub.put(protocol.encode_joints(msg))  # names in another order: mapped by name
                 executor.put("nr3d/r1/target", b"not an nr3d message")
                 time.sleep(0.03)
-            assert abs(arm.q[0] - goal[0]) <= 0.02
+                settled = settled + 1 if abs(arm.q[0] - goal[0]) <= 0.02 else 0
+            assert settled >= 10, arm.q[0] - goal[0]
             assert node.rejected > 0 and "magic" in node.last_error
             other = protocol.JointsMessage("r1", protocol.now_ns(), ("a", "b"), np.array([9.0, 9.0]))
             target_pub.put(protocol.encode_joints(other))  # well formed, but not this arm's joints

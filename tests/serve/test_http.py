@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -19,7 +20,7 @@ import pytest
 from contract_model import reference_actions
 from serve_helpers import REPO, Server, load_json, metric_value, png_claiming, running_server
 
-from nr3d_serve.errors import InputError
+from nr3d_serve.errors import InputError, TransportError
 from nr3d_serve.protocol import EncodedImage, FrameMessage, decode_actions, encode_frame, now_ns
 from nr3d_serve.remote import HttpPolicy
 from nr3d_serve.runtime import encode_image
@@ -134,6 +135,11 @@ def test_act_octet_stream_frame_json_and_binary_replies(
     np.testing.assert_allclose(out.actions, want, rtol=1e-4, atol=1e-4)
     with pytest.raises(InputError, match="state has 2 values"):
         pol.infer(Observation(obs.images, np.zeros(2), k))
+    # a stale frame is the transport's problem (send a fresh one), not the caller's input: TransportError
+    old = dataclasses.replace(obs, stamp_ns=time.time_ns() - 60 * 10**9)
+    with pytest.raises(TransportError, match="ms old") as stale:
+        pol.infer(old)
+    assert not isinstance(stale.value, InputError)
     # each thread keeps its own connection; close() closes every one of them
     with ThreadPoolExecutor(3) as ex:
         conns = list(ex.map(lambda _: (pol.infer(obs), pol._conn())[1], range(3)))
