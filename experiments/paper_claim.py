@@ -331,14 +331,18 @@ class Progress:
         return {"reached": self.reached, "lifted": self.lifted, "min_dist_m": round(self.min_dist, 4)}
 
 
-def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) -> dict[str, Any]:
+def lockstep_episode(
+    sim: Any, drive: Any, policy: Any, task: Any, seed: int, bridge_cycles: int = 1
+) -> dict[str, Any]:
     """One closed-loop episode in sim time; returns success, ticks, why it stopped, and how far it got
     (:class:`Progress`).
 
     Per 30 Hz tick: when at most half a chunk of planned actions is left, render the cameras, read the joints
     the motors reported over CAN and ask the policy; chunk step i is for tick t + i (the frame's own tick is
     step 0, the ONNX contract); overlapping predictions blend 0.3 old + 0.7 new (the executor's ``weighted``).
-    Then one bridge cycle and 1/30 s of physics; the episode ends at success or the task's time limit.
+    Then one bridge cycle and 1/30 s of physics (``bridge_cycles`` > 1: that many bridge cycles on the same
+    target, each followed by its share of the 1/30 s, as a bridge looping faster than the policy's rate does);
+    the episode ends at success or the task's time limit.
     """
     from nr3d_serve.errors import MotorError
     from nr3d_serve.spec import Observation
@@ -367,10 +371,12 @@ def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) ->
                 for i, a in enumerate(actions):
                     k = t + i
                     plan[k] = a if k not in plan else 0.3 * plan[k] + 0.7 * a
-            drive.command(np.asarray(plan.pop(t), dtype=np.float64))
+            target = np.asarray(plan.pop(t), dtype=np.float64)
             for k in [k for k in plan if k < t]:
                 del plan[k]
-            sim.step(dt)
+            for _ in range(bridge_cycles):
+                drive.command(target)
+                sim.step(dt / bridge_cycles)
             progress.update()
             if task.success(sim):
                 return {"seed": seed, "success": True, "ticks": t + 1, "requests": requests, **progress.row()}
@@ -380,8 +386,11 @@ def lockstep_episode(sim: Any, drive: Any, policy: Any, task: Any, seed: int) ->
     return {"seed": seed, "success": False, "ticks": max_ticks, "requests": requests, **progress.row()}
 
 
-def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> dict[str, Any]:
-    """``episodes`` lockstep episodes of the ONNX policy ``model`` at the eval-split seeds of ``task_name``."""
+def lockstep_eval(
+    model: Path, task_name: str, episodes: int, seed: int = 0, bridge_cycles: int = 1
+) -> dict[str, Any]:
+    """``episodes`` lockstep episodes of the ONNX policy ``model`` at the eval-split seeds of ``task_name``
+    (``bridge_cycles`` bridge cycles per 30 Hz policy tick, see :func:`lockstep_episode`)."""
     from nr3d_clients.sim.env import KochSim
     from nr3d_clients.sim.recorder import CanDrive
     from nr3d_clients.sim.tasks import episode_seed, get_task
@@ -397,7 +406,7 @@ def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> 
     rows = []
     try:
         for ep in range(episodes):
-            r = lockstep_episode(sim, drive, policy, task, episode_seed("eval", ep, seed))
+            r = lockstep_episode(sim, drive, policy, task, episode_seed("eval", ep, seed), bridge_cycles)
             rows.append(r)
             print(
                 f"  {task_name} {model.name} episode {ep + 1}/{episodes} seed {r['seed']}: "
@@ -415,7 +424,8 @@ def lockstep_eval(model: Path, task_name: str, episodes: int, seed: int = 0) -> 
         "task": task_name,
         "model": rel(model),
         "model_id": policy.spec.model_id,
-        "mode": "lockstep, in-process onnxruntime (1 thread)",
+        "mode": "lockstep, in-process onnxruntime (1 thread)"
+        + (f", bridge at {30 * bridge_cycles} Hz" if bridge_cycles > 1 else ""),
         "episodes": episodes,
         "successes": n_ok,
         "success_rate": n_ok / episodes,

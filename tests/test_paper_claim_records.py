@@ -226,3 +226,34 @@ def test_int8_recipe_records_agree_with_their_rows_and_the_docs() -> None:
         assert (
             f"| {e['calib_frames']} | {e['action_error_max']:.3f} / {e['action_error_mean']:.4f} |" in plain
         )
+
+
+def test_bridge_rate_records_agree_with_their_rows_and_the_docs() -> None:
+    d = REPO / "experiments" / "records" / "bridge_rate"
+    doc = " ".join((REPO / "docs" / "bridge.md").read_text().split())
+    mc = _int8_recipes().mcnemar
+    figs: dict[str, list] = {"before": [], "30": [], "120": [], "p": []}
+    for name, before in (
+        ("place_in_bin_long", "paper_claim_long"),
+        ("place_in_bin_seed1", "paper_claim_seed1"),
+    ):
+        runs = json.loads((d / f"{name}.json").read_text())["runs"]
+        slow, fast = runs["30"], runs["120"]
+        assert slow["seeds"] == fast["seeds"] and len(slow["seeds"]) == 100  # paired: the same layouts
+        for r in (slow, fast):
+            assert r["successes"] == sum(r["success_per_episode"])
+        pair = mc(slow["success_per_episode"], fast["success_per_episode"])
+        assert fast["paired_with_first"]["p_two_sided"] == pair["p_two_sided"]
+        old = json.loads(
+            (REPO / "experiments" / "records" / before / "eval" / "place_in_bin" / "fused.json").read_text()
+        )
+        assert [r["seed"] for r in old["rows"]] == slow["seeds"]
+        for key, v in (("before", old["successes"]), ("30", slow["successes"]), ("120", fast["successes"])):
+            figs[key].append(v)
+        figs["p"].append(f"{pair['p_two_sided']:.2f}")
+    b, s30, s120, p = figs["before"], figs["30"], figs["120"], figs["p"]
+    assert (
+        f"succeeded {b[0]} and {b[1]} times out of 100 before the bound, {s30[0]} and {s30[1]} with it at 30 Hz,"
+        f" and {s120[0]} and {s120[1]} with the bridge at 120 Hz"
+    ) in doc
+    assert f"McNemar p {p[0]} and {p[1]}" in doc
