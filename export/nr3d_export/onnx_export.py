@@ -38,12 +38,7 @@ from nr3d_serve.spec import PolicySpec, intrinsics_from_fov
 from .fileio import StagedFiles, dir_write_problem
 from .onnx_graph import DEFAULT_OPSET, add_missing_input, compose_diffusion, torch_to_onnx
 from .onnx_verify import PARITY_TOL, Feeds, ParityReport, check_model, make_session, parity
-
-INT8_OPS = (
-    "Conv",
-    "MatMul",
-    "Gemm",
-)  # what --int8 may quantise; nr3d_export.quantize.DEFAULT_RECIPE's op_types
+from .quantize import INT8_OPS
 
 ONNX_FORMAT_VERSION = "1"
 META_FORMAT = "nr3d.format_version"

@@ -48,6 +48,11 @@ from .onnx_verify import Feeds, make_session
 # pick exactly the first Conv under /backbone_3d/ for every backbone.
 STEM_3D_PATTERN = r"/backbone_3d/(conv1|patch_embed|stages/stages\.0/stages\.0\.0)/Conv"
 SENSITIVE_PATTERNS: tuple[str, ...] = (r"/depth_net/out/", STEM_3D_PATTERN)
+INT8_OPS = (
+    "Conv",
+    "MatMul",
+    "Gemm",
+)  # where the FLOPs are: what the default quantises (nr3d-export --int8-ops)
 
 
 @dataclass(frozen=True)
@@ -56,7 +61,7 @@ class Int8Recipe:
 
     name: str = "qop_cmg_pc_u8_rr"
     quant_format: str = "qoperator"  # "qoperator" (QLinearConv/QLinearMatMul; fastest on CPU) or "qdq"
-    op_types: tuple[str, ...] | None = ("Conv", "MatMul", "Gemm")  # None: every type the quantiser supports
+    op_types: tuple[str, ...] | None = INT8_OPS  # None: every type the quantiser supports
     per_channel: bool = True
     # 7-bit weights. Without AVX-512 VNNI (AVX2, plain AVX-512BW), onnxruntime's u8s8 kernels add pairs of
     # u8 x s8 products in int16 with saturation, so full-range weights can overflow and give wrong actions
