@@ -13,22 +13,10 @@ lockstep evaluation of experiments/paper_claim.py, at the same eval-split seeds.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 from pathlib import Path
 from typing import Any
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load(name: str) -> Any:
-    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,7 +37,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--cycles must be comma-separated integers, got {args.cycles!r}")
     if not cycles or min(cycles) < 1:
         p.error(f"--cycles must name integers >= 1, got {args.cycles!r}")
-    pc, mcnemar = _load("paper_claim"), _load("int8_recipes").mcnemar
+    import paper_claim as pc  # experiments/, this script's folder, is on sys.path
+    from int8_recipes import mcnemar
+
     out: dict[str, Any] = {"model": str(args.model), "task": args.task, "runs": {}}
     ref: list[bool] | None = None
     for k in cycles:
@@ -64,12 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         if ref is None:
             ref = wins
         else:
-            pair = mcnemar(ref, wins)
-            run["paired_with_first"] = {
-                "first_only": pair["fp32_only"],
-                "this_only": pair["int8_only"],
-                "p_two_sided": pair["p_two_sided"],
-            }
+            run["paired_with_first"] = mcnemar(ref, wins, labels=("first_only", "this_only"))
         out["runs"][str(30 * k)] = run
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import math
 import sys
@@ -26,17 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _paper_claim() -> Any:
-    spec = importlib.util.spec_from_file_location("paper_claim", REPO / "experiments" / "paper_claim.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_claim"] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def recipes(base: Any, calib_frames: int) -> dict[str, tuple[Any, int]]:
@@ -57,12 +45,11 @@ class Frames:
     spaced frames that ``nr3d-export --calib-samples n`` calibrates on (``dataset_observations``)."""
 
     def __init__(self, data: Path, spec: Any) -> None:
-        from nr3d_export.data.lerobot import LeRobotDataset
-        from nr3d_export.onnx_data import dataset_observations
+        from nr3d_export.onnx_export import dataset_feeds
 
-        self.n = LeRobotDataset(data).num_frames
-        fov = (spec.extra.get("config") or {}).get("policy", {}).get("fov_deg")
-        self.obs = dataset_observations(data, spec, self.n, fov_deg=fov)
+        everything = sys.maxsize  # all frames, in one batch
+        self.obs = dataset_feeds(data, spec, everything, batch=everything)[0]
+        self.n = len(self.obs["images"])
 
     def grid(self, n: int) -> np.ndarray:
         return np.unique(np.linspace(0, self.n - 1, min(n, self.n)).round().astype(int))
@@ -77,14 +64,17 @@ class Frames:
         return rest[np.unique(np.linspace(0, len(rest) - 1, min(n_err, len(rest))).round().astype(int))]
 
 
-def mcnemar(a: list[bool], b: list[bool]) -> dict[str, Any]:
-    """Exact two-sided McNemar test on paired outcomes (the same seeds)."""
+def mcnemar(
+    a: list[bool], b: list[bool], labels: tuple[str, str] = ("fp32_only", "int8_only")
+) -> dict[str, Any]:
+    """Exact two-sided McNemar test on paired outcomes (the same seeds): how many succeed only in ``a``, only
+    in ``b`` (under ``labels``), and p."""
     only_a = sum(x and not y for x, y in zip(a, b, strict=True))
     only_b = sum(y and not x for x, y in zip(a, b, strict=True))
     n = only_a + only_b
     k = min(only_a, only_b)
     p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-    return {"fp32_only": only_a, "int8_only": only_b, "p_two_sided": round(p, 4)}
+    return {labels[0]: only_a, labels[1]: only_b, "p_two_sided": round(p, 4)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     keep = args.keep or Path(tempfile.mkdtemp(prefix="nr3d-int8-recipes-"))
     keep.mkdir(parents=True, exist_ok=True)
-    pc = _paper_claim() if to_eval else None
+    if to_eval:
+        import paper_claim as pc  # experiments/, this script's folder, is on sys.path
     fp32_rows: list[bool] | None = None
     if to_eval:
         if args.fp32_eval:
