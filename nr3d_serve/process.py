@@ -50,9 +50,7 @@ class ServiceProcess:
         log_level: str = "warning",
         uvicorn_args: Sequence[str] = (),
     ) -> None:
-        self.http_port, self.zenoh_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self._pick_ports()
         self.log_path = Path(log_path)
         base = {k: v for k, v in os.environ.items() if not (clean_env and k.startswith("NR3D_"))}
         base.update(
@@ -68,11 +66,37 @@ class ServiceProcess:
         self.log_level = log_level
         self.uvicorn_args = list(uvicorn_args)
         self.proc: subprocess.Popen[bytes] | None = None
+        self._was_ready = False
 
-    def start(self, timeout_s: float = 90.0) -> ServiceProcess:
-        """Start the process (appending to the log) and wait until ``/readyz`` answers 200."""
-        self.launch()
-        return self.wait_ready(timeout_s)
+    def _pick_ports(self) -> None:
+        self.http_port, self.zenoh_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def start(self, timeout_s: float = 90.0, port_tries: int = 3) -> ServiceProcess:
+        """Start the process (appending to the log) and wait until ``/readyz`` answers 200.
+
+        A free port can be taken by another process between ``free_port()`` and the service's bind. Until the
+        service has been ready once, a start that fails on "address already in use" picks new ports (``url``
+        and ``endpoint`` change) and tries again, ``port_tries`` times in all; a restart keeps its ports.
+        """
+        for attempt in range(max(1, port_tries)):
+            logged = self.log_path.stat().st_size if self.log_path.exists() else 0
+            self.launch()
+            try:
+                self.wait_ready(timeout_s)
+            except TransportError:
+                in_use = "address already in use" in self.log_tail(since=logged).lower()
+                if self._was_ready or not in_use or attempt == port_tries - 1:
+                    raise
+                old = self.endpoint
+                self._pick_ports()
+                if self.env.get("NR3D_ZENOH_LISTEN") == old:
+                    self.env["NR3D_ZENOH_LISTEN"] = self.endpoint
+                continue
+            self._was_ready = True
+            return self
+        raise AssertionError("unreachable")
 
     def launch(self) -> None:
         """Start the process without waiting for it."""
@@ -108,9 +132,12 @@ class ServiceProcess:
         with urllib.request.urlopen(self.url + path, timeout=5.0) as r:
             return r.read().decode()
 
-    def log_tail(self, chars: int = 3000) -> str:
+    def log_tail(self, chars: int = 3000, since: int = 0) -> str:
+        """The end of the log (from byte ``since`` on)."""
         try:
-            return self.log_path.read_text(errors="replace")[-chars:]
+            with open(self.log_path, "rb") as f:
+                f.seek(since)
+                return f.read().decode(errors="replace")[-chars:]
         except OSError:
             return ""
 

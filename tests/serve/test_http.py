@@ -457,3 +457,21 @@ def test_remote_clients_stay_light() -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_a_port_taken_before_the_first_start_is_replaced(models: dict[str, Path], tmp_path: Path) -> None:
+    """free_port() races with every other process on the host: a first start that finds its port taken picks
+    new ports instead of failing; the port's holder keeps it."""
+    import socket
+
+    from nr3d_serve.process import ServiceProcess
+
+    svc = ServiceProcess(models["act"], log_path=tmp_path / "svc.log", env={"NR3D_ZENOH_ENABLED": "false"})
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        taken = holder.getsockname()[1]
+        svc.http_port, svc.url = taken, f"http://127.0.0.1:{taken}"
+        with svc:
+            assert svc.http_port != taken and svc.get_json("/healthz")
+            assert "address already in use" in svc.log_path.read_text().lower()  # the first try hit it
