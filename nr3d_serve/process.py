@@ -67,6 +67,7 @@ class ServiceProcess:
         self.uvicorn_args = list(uvicorn_args)
         self.proc: subprocess.Popen[bytes] | None = None
         self._was_ready = False
+        self._log_mark = 0
 
     def _pick_ports(self) -> None:
         self.http_port, self.zenoh_port = free_port(), free_port()
@@ -74,39 +75,43 @@ class ServiceProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def start(self, timeout_s: float = 90.0, port_tries: int = 3) -> ServiceProcess:
-        """Start the process (appending to the log) and wait until ``/readyz`` answers 200.
+        """Start the process (appending to the log) and wait until ``/readyz`` answers 200 (``wait_ready``)."""
+        self.launch()
+        return self.wait_ready(timeout_s, port_tries)
+
+    def launch(self) -> None:
+        """Start the process without waiting for it (``wait_ready`` waits)."""
+        cmd = [sys.executable, "-m", "uvicorn", "nr3d_serve.app:app", "--host", "127.0.0.1"]
+        cmd += ["--port", str(self.http_port), "--log-level", self.log_level, *self.uvicorn_args]
+        self._log_mark = self.log_path.stat().st_size if self.log_path.exists() else 0
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+
+    def wait_ready(self, timeout_s: float = 90.0, port_tries: int = 3) -> ServiceProcess:
+        """Wait until ``/readyz`` answers 200; a process that exits first, or a timeout, raises TransportError.
 
         A free port can be taken by another process between ``free_port()`` and the service's bind. Until the
-        service has been ready once, a start that fails on "address already in use" picks new ports (``url``
-        and ``endpoint`` change) and tries again, ``port_tries`` times in all; a restart keeps its ports.
+        service has been ready once, a launch that fails on "address already in use" picks new ports (``url``
+        and ``endpoint`` change) and launches again, ``port_tries`` launches in all; a restart keeps its ports.
         """
         for attempt in range(max(1, port_tries)):
-            logged = self.log_path.stat().st_size if self.log_path.exists() else 0
-            self.launch()
             try:
-                self.wait_ready(timeout_s)
+                self._wait_once(timeout_s)
             except TransportError:
-                in_use = "address already in use" in self.log_tail(since=logged).lower()
+                in_use = "address already in use" in self.log_tail(since=self._log_mark).lower()
                 if self._was_ready or not in_use or attempt == port_tries - 1:
                     raise
                 old = self.endpoint
                 self._pick_ports()
                 if self.env.get("NR3D_ZENOH_LISTEN") == old:
                     self.env["NR3D_ZENOH_LISTEN"] = self.endpoint
+                self.launch()
                 continue
             self._was_ready = True
             return self
         raise AssertionError("unreachable")
 
-    def launch(self) -> None:
-        """Start the process without waiting for it."""
-        cmd = [sys.executable, "-m", "uvicorn", "nr3d_serve.app:app", "--host", "127.0.0.1"]
-        cmd += ["--port", str(self.http_port), "--log-level", self.log_level, *self.uvicorn_args]
-        with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
-
-    def wait_ready(self, timeout_s: float = 90.0) -> ServiceProcess:
-        """Wait until ``/readyz`` answers 200; a process that exits first, or a timeout, raises TransportError."""
+    def _wait_once(self, timeout_s: float) -> None:
         assert self.proc is not None, "launch() first"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -117,7 +122,7 @@ class ServiceProcess:
             try:
                 with urllib.request.urlopen(self.url + "/readyz", timeout=2.0) as r:
                     if r.status == 200:
-                        return self
+                        return
             except (urllib.error.URLError, ConnectionError, TimeoutError):
                 pass  # not listening yet
             time.sleep(0.1)

@@ -85,6 +85,7 @@ class StagedFiles:
 
     def __init__(self) -> None:
         self._staged: list[tuple[Path, Path]] = []  # (temporary, target)
+        self._removed: list[Path] = []
         self._made_dirs: list[Path] = []
         self._committed = False
 
@@ -126,18 +127,25 @@ class StagedFiles:
             f.parent.mkdir(parents=True, exist_ok=True)
             f.write_bytes(data)
 
+    def remove(self, path: str | os.PathLike[str]) -> None:
+        """Stage the removal of ``path`` (a file or directory that may not exist), with the others: an old output
+        that this set of files no longer has. A failed commit puts it back."""
+        self._removed.append(Path(path))
+
     def commit(self) -> list[Path]:
-        """Rename every staged temporary over its target; returns the targets. All or nothing."""
+        """Rename every staged temporary over its target and take out the removed paths; returns the targets
+        written. All or nothing."""
         done: list[_Placed] = []
         try:
-            for tmp, target in self._staged:
+            for tmp, target in [*((None, r) for r in self._removed), *self._staged]:
                 placed = _Placed(target)
                 done.append(placed)
                 if target.exists() or target.is_symlink():
                     placed.aside = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
                     os.replace(target, placed.aside / target.name)
-                os.replace(tmp, target)
-                placed.new_in_place = True
+                if tmp is not None:
+                    os.replace(tmp, target)
+                    placed.new_in_place = True
         except BaseException:
             for placed in reversed(done):
                 placed.undo()
@@ -155,7 +163,7 @@ class StagedFiles:
         for d in reversed(self._made_dirs):
             with contextlib.suppress(OSError):  # not empty: something else was put there meanwhile
                 d.rmdir()
-        self._staged, self._made_dirs = [], []
+        self._staged, self._made_dirs, self._removed = [], [], []
 
 
 class _Placed:

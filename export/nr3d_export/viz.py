@@ -543,6 +543,10 @@ def visualise(args: argparse.Namespace) -> dict:
         with StagedFiles() as staged:
             for key, blob in blobs.items():
                 staged.add_file(paths[key], blob)
+            # a cloud omitted this time: an older run's file would pass for this one's
+            for name in CLOUD_NAMES:
+                if name not in aligned:
+                    staged.remove(out / f"{name}.ply")
             staged.commit()
     except OSError as e:
         raise ConfigError(f"cannot write the results into --out {str(out)!r}: {e}") from e

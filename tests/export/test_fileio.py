@@ -43,6 +43,7 @@ def test_staged_files_land_together_or_not_at_all(tmp_path: Path, monkeypatch) -
     (tmp_path / "a.onnx").write_bytes(b"old a")
     (tmp_path / "repo" / "m").mkdir(parents=True)
     (tmp_path / "repo" / "m" / "config.pbtxt").write_bytes(b"old config")
+    (tmp_path / "stale.onnx").write_bytes(b"an older output")
 
     def snapshot() -> dict[str, bytes | None]:
         return {
@@ -64,6 +65,7 @@ def test_staged_files_land_together_or_not_at_all(tmp_path: Path, monkeypatch) -
         staged.add_file(tmp_path / "a.onnx", b"new a")
         staged.add_dir(tmp_path / "repo" / "m", {"config.pbtxt": b"new config", "1/model.onnx": b"m"})
         staged.add_file(tmp_path / "new" / "b.onnx", b"new b")  # "new/" is made for it, then removed
+        staged.remove(tmp_path / "stale.onnx")  # taken out first, put back by the failure
         staged.commit()
     monkeypatch.undo()
     assert str(tmp_path / "a.onnx") in calls  # the first target had been replaced before the failure
@@ -72,6 +74,8 @@ def test_staged_files_land_together_or_not_at_all(tmp_path: Path, monkeypatch) -
     with StagedFiles() as staged:
         staged.add_file(tmp_path / "a.onnx", b"new a")
         staged.add_dir(tmp_path / "repo" / "m", {"config.pbtxt": b"new config", "1/model.onnx": b"m"})
+        staged.remove(tmp_path / "stale.onnx")
+        staged.remove(tmp_path / "never-was.onnx")  # nothing to remove: fine
         staged.commit()
     assert (tmp_path / "a.onnx").read_bytes() == b"new a"
     assert sorted(p.name for p in (tmp_path / "repo").iterdir()) == ["m"]

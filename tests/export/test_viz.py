@@ -237,6 +237,39 @@ def test_depth_net_checkpoint_predicts_the_disparity(tmp_path, capsys) -> None:
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_a_cloud_omitted_this_run_leaves_no_older_file_behind(tmp_path, capsys) -> None:
+    """A depth net that predicts d_pred <= 0 everywhere has no naive 1/d_pred cloud: the naive.ply of an earlier
+    run into the same --out must not stay there to pass for this run's."""
+    from nr3d_export import build_policy, get_config, save_checkpoint
+
+    cfg = get_config("tiny")
+    policy = build_policy(cfg.policy).eval()
+    with torch.no_grad():  # d_pred = -1 on every pixel
+        policy.depth_net.out.weight.zero_()
+        policy.depth_net.out.bias.fill_(-1.0)
+    save_checkpoint(tmp_path / "neg.pt", policy, cfg)
+    rgb, depth, _ = _scene()
+    cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.save(tmp_path / "d.npy", depth)
+    args = [
+        "--image",
+        str(tmp_path / "im.png"),
+        "--depth",
+        str(tmp_path / "d.npy"),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    assert viz.main(args) == 0  # the affine prediction: every cloud, naive.ply among them
+    first = json.loads(capsys.readouterr().out)
+    assert (tmp_path / "o" / "naive.ply").exists() and "naive" in first["files"]
+    assert viz.main([*args, "--depth-net", str(tmp_path / "neg.pt")]) == 0
+    second = json.loads(capsys.readouterr().out)
+    assert "omitted" in second["metrics"]["naive"] and "naive" not in second["files"]
+    assert not (tmp_path / "o" / "naive.ply").exists()
+    assert (tmp_path / "o" / "gt.ply").exists() and (tmp_path / "o" / "metrics.json").exists()
+    assert not [p.name for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]  # no temporaries
+
+
 def test_unusable_out_is_a_clear_error_and_a_failed_write_leaves_no_half_result(tmp_path, capsys) -> None:
     rgb, depth, _ = _scene()
     cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

@@ -21,8 +21,15 @@ class Server(ServiceProcess):
 
     def __init__(self, env: dict[str, str], log_path: Path) -> None:
         super().__init__(log_path=log_path, env=env, log_level="info")
-        self.port, self.zenoh = self.http_port, self.endpoint
         self.launch()
+
+    @property
+    def port(self) -> int:
+        return self.http_port
+
+    @property
+    def zenoh(self) -> str:
+        return self.endpoint
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")

@@ -459,9 +459,13 @@ def test_remote_clients_stay_light() -> None:
     assert r.stdout.strip() == "[]"
 
 
-def test_a_port_taken_before_the_first_start_is_replaced(models: dict[str, Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize("way", ["start", "launch_then_wait"])
+def test_a_port_taken_before_the_first_start_is_replaced(
+    models: dict[str, Path], tmp_path: Path, way: str
+) -> None:
     """free_port() races with every other process on the host: a first start that finds its port taken picks
-    new ports instead of failing; the port's holder keeps it."""
+    new ports instead of failing; the port's holder keeps it. The tests' Server launches first and waits later
+    (several services come up at once), so that way retries too."""
     import socket
 
     from nr3d_serve.process import ServiceProcess
@@ -472,6 +476,13 @@ def test_a_port_taken_before_the_first_start_is_replaced(models: dict[str, Path]
         holder.listen()
         taken = holder.getsockname()[1]
         svc.http_port, svc.url = taken, f"http://127.0.0.1:{taken}"
-        with svc:
+        try:
+            if way == "start":
+                svc.start()
+            else:
+                svc.launch()
+                svc.wait_ready()
             assert svc.http_port != taken and svc.get_json("/healthz")
             assert "address already in use" in svc.log_path.read_text().lower()  # the first try hit it
+        finally:
+            svc.stop()

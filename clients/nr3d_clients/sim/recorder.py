@@ -109,15 +109,23 @@ class CanDrive:
 
         channel = f"nr3d-record-{os.getpid()}-{next(_CHANNELS)}"
         self._buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
-        self.bank = SimMotorBank(self._buses[0], koch_sim_motor_configs(), clock=sim.clock)
-        sim.torque_source = self.bank
-        self.bank.start()
-        # Lockstep: physics waits for the bridge, so waiting longer for replies costs nothing when they come
-        # at once and keeps a busy machine's scheduling delays from counting as silent motors.
-        cfg = koch_bridge_config(
-            interface="virtual", channel=channel, reply_timeout_s=0.25, start_timeout_s=1.0
-        )
-        self.bridge = Bridge(self._buses[1], cfg, clock=sim.clock)
+        bank: SimMotorBank | None = None
+        try:
+            bank = self.bank = SimMotorBank(self._buses[0], koch_sim_motor_configs(), clock=sim.clock)
+            sim.torque_source = bank
+            bank.start()
+            # Lockstep: physics waits for the bridge, so waiting longer for replies costs nothing when they come
+            # at once and keeps a busy machine's scheduling delays from counting as silent motors.
+            cfg = koch_bridge_config(
+                interface="virtual", channel=channel, reply_timeout_s=0.25, start_timeout_s=1.0
+            )
+            self.bridge = Bridge(self._buses[1], cfg, clock=sim.clock)
+        except BaseException:  # nothing half-built stays behind: the motor thread stops, the buses close
+            if bank is not None:
+                bank.stop()
+            for b in self._buses:
+                b.shutdown()
+            raise
         self.sim = sim
 
     def begin(self) -> None:
@@ -200,11 +208,12 @@ def record(cfg: RecordConfig, progress: bool = True) -> RecordResult:
     if unknown:
         sim.close()
         raise ConfigError(f"unknown cameras {unknown}; the sim has {list(sim.camera_names)}")
-    drive: CanDrive | PDDrive = CanDrive(sim) if cfg.drive == "can" else PDDrive(sim)
     h, w = cfg.image_size
     result = RecordResult(Path(cfg.out), 0, 0)
     max_attempts = cfg.attempt_limit
+    drive: CanDrive | PDDrive | None = None
     try:
+        drive = CanDrive(sim) if cfg.drive == "can" else PDDrive(sim)
         try:
             writer = LeRobotWriter(
                 cfg.out,
@@ -264,8 +273,11 @@ def record(cfg: RecordConfig, progress: bool = True) -> RecordResult:
                     f"no successful {cfg.task} episodes in {result.attempts} attempts; nothing was written"
                 )
     finally:
-        drive.close()
-        sim.close()
+        try:
+            if drive is not None:
+                drive.close()
+        finally:
+            sim.close()
     result.wall_s = time.perf_counter() - t0
     return result
 
