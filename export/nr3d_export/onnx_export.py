@@ -37,7 +37,15 @@ from nr3d_serve.spec import PolicySpec, intrinsics_from_fov
 
 from .fileio import StagedFiles, dir_write_problem
 from .onnx_graph import DEFAULT_OPSET, add_missing_input, compose_diffusion, torch_to_onnx
-from .onnx_verify import PARITY_TOL, Feeds, ParityReport, check_model, make_session, parity
+from .onnx_verify import (
+    PARITY_TOL,
+    SENSITIVITY_FACTOR,
+    Feeds,
+    ParityReport,
+    check_model,
+    make_session,
+    parity,
+)
 from .quantize import INT8_OPS
 
 ONNX_FORMAT_VERSION = "1"
@@ -400,10 +408,16 @@ def export_policy(
         for source, batches in sources:
             r = parity(sess, prob_sess, ref, batches, spec.action_kinds, source, opts.tol)
             reports.append(r)
+            sampler = (
+                f"; sampler sensitivity {r.sampler_sensitivity:.3g}, {r.violations} entries beyond bound"
+                f" + {SENSITIVITY_FACTOR:g} x sensitivity"
+                if spec.head == "diffusion"
+                else ""
+            )
             log(
                 f"parity ({r.source}, {r.n_samples} samples): max abs action error {r.max_abs_error:.3g}"
                 f" (mean {r.mean_abs_error:.3g}; binary dims compared as probabilities, {r.binary_mismatches}"
-                f" unexcused flips; bound {r.tol:g}) -> {'ok' if r.ok else 'FAILED'}"
+                f" unexcused flips; bound {r.tol:g}{sampler}) -> {'ok' if r.ok else 'FAILED'}"
             )
         bad = [r for r in reports if not r.ok]
         if bad:
@@ -411,7 +425,7 @@ def export_policy(
                 f"parity check failed for {out_path.name}: "
                 + "; ".join(
                     f"{r.source}: max abs error {r.max_abs_error:.3g} (bound {r.tol:g}),"
-                    f" {r.binary_mismatches} binary mismatches"
+                    f" {r.violations} entries beyond the bound, {r.binary_mismatches} binary mismatches"
                     for r in bad
                 )
                 + " (nothing written)"
@@ -568,7 +582,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--random-samples", type=int, default=4, help="random observations for parity (default 4)")
     p.add_argument(
-        "--tol", type=float, default=PARITY_TOL, help=f"max abs action error allowed (default {PARITY_TOL})"
+        "--tol",
+        type=float,
+        default=PARITY_TOL,
+        help=f"max abs action error allowed (default {PARITY_TOL}); diffusion entries also get"
+        " 4x the sampler's measured rounding sensitivity (docs/export.md)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random parity inputs and diffusion noise")
     p.add_argument(

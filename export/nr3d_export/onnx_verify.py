@@ -5,6 +5,16 @@ fp32 rounding difference right at the threshold would flip one: they are compare
 on a verification twin of the graph that emits the probability p (``unnormalize_actions(...,
 binary_output="probability")``, the same weights). The thresholded graph must then agree with torch everywhere
 except where torch's p lies within ``tol`` of 0.5.
+
+Diffusion heads: the DDIM sampler's first step estimates x_0 = (x_T - sqrt(1 - ab_T) eps) / sqrt(ab_T) with
+ab_T = 2.4e-7 at the squared-cosine schedule's last training step, so on every entry whose estimate is not clipped
+it multiplies the noise prediction's fp32 rounding by about 2,000. Two correct fp32 implementations (torch's
+kernels and onnxruntime's, or one library on two CPUs) then differ by far more than 1e-4 there. So the check
+measures that amplification on the torch model itself: it runs torch's sampler again with the ``noise`` input
+nudged by ``NUDGE`` (a few fp32 ulps, the size of the rounding differences between kernel libraries),
+``NUDGE_DRAWS`` times, and lets each entry differ by ``tol`` plus ``SENSITIVITY_FACTOR`` times the largest change
+a nudge made to it. An entry the sampler does not amplify keeps the plain ``tol``; a wrong export (other
+weights, schedule or clip) still fails, because it moves entries far more than rounding does (tested).
 """
 
 from __future__ import annotations
@@ -19,6 +29,9 @@ import onnxruntime as ort
 from nr3d_serve.errors import ExportError
 
 PARITY_TOL = 1e-4  # max abs action error in robot units, fp32 (the issue's bound)
+NUDGE = 1e-6  # added to each standard-normal noise entry times a standard normal draw: ~8 fp32 ulps at 1
+NUDGE_DRAWS = 2
+SENSITIVITY_FACTOR = 4.0
 
 Feeds = dict[str, np.ndarray]
 
@@ -33,10 +46,13 @@ class ParityReport:
     mean_abs_error: float
     binary_mismatches: int  # thresholded binary entries that differ while torch's p is not within tol of 0.5
     tol: float = PARITY_TOL
+    # diffusion: the largest change that nudging the noise by a few ulps made to torch's own actions (0 otherwise)
+    sampler_sensitivity: float = 0.0
+    violations: int = 0  # entries beyond tol + SENSITIVITY_FACTOR x their own sensitivity, or not finite
 
     @property
     def ok(self) -> bool:
-        return bool(self.max_abs_error <= self.tol and self.binary_mismatches == 0)
+        return bool(self.violations == 0 and self.binary_mismatches == 0 and np.isfinite(self.max_abs_error))
 
     def to_dict(self) -> dict[str, float | int | str | bool]:
         return {**asdict(self), "ok": self.ok}
@@ -72,34 +88,49 @@ def parity(
     action_kinds: tuple[str, ...],
     source: str,
     tol: float = PARITY_TOL,
+    nudge_draws: int = NUDGE_DRAWS,
 ) -> ParityReport:
     """Run every feed dict through the sessions and ``torch_fn`` (feeds -> thresholded actions, probability
-    actions or None). ``prob_session`` is the probability twin (None when the policy has no binary dims)."""
+    actions or None). ``prob_session`` is the probability twin (None when the policy has no binary dims). Feeds
+    with ``noise`` (diffusion) are also run through ``torch_fn`` with the noise nudged, ``nudge_draws`` times,
+    to measure how much the sampler amplifies rounding (module docstring)."""
     binary = np.array([k == "binary" for k in action_kinds])
-    worst = total = 0.0
-    count = n = mismatches = 0
+    worst = total = sens_max = 0.0
+    count = n = mismatches = violations = 0
+    rng = np.random.default_rng(0)
     for feeds in batches:
         ref, ref_p = torch_fn(feeds)
         (got,) = session.run(["actions"], feeds)
         if got.shape != ref.shape:
             raise ExportError(f"onnxruntime gave actions of shape {got.shape}, torch {ref.shape}")
-        if prob_session is not None and ref_p is not None:
+        use_p = prob_session is not None and ref_p is not None
+        sens = np.zeros(ref.shape)
+        for _ in range(nudge_draws if "noise" in feeds else 0):
+            noise = feeds["noise"] + NUDGE * rng.standard_normal(feeds["noise"].shape)
+            moved, moved_p = torch_fn({**feeds, "noise": noise.astype(np.float32)})
+            base, other = (ref_p, moved_p) if use_p else (ref, moved)
+            sens = np.maximum(sens, np.abs(np.asarray(other, np.float64) - np.asarray(base, np.float64)))
+        allow = tol + SENSITIVITY_FACTOR * sens
+        if use_p:
             (got_p,) = prob_session.run(["actions"], feeds)
             err = np.abs(got_p.astype(np.float64) - ref_p.astype(np.float64))  # every dim, binary as p
             flips = np.abs(got[..., binary] - ref[..., binary]) > 0.5
-            on_threshold = np.abs(ref_p[..., binary] - 0.5) <= tol
+            on_threshold = np.abs(ref_p[..., binary] - 0.5) <= allow[..., binary]
             mismatches += int((flips & ~on_threshold).sum())
         else:
             err = np.abs(got.astype(np.float64) - ref.astype(np.float64))
             mismatches += int((err[..., binary] > 0.5).sum())
-            err = err[..., ~binary]
+            err, allow, sens = err[..., ~binary], allow[..., ~binary], sens[..., ~binary]
         if not np.isfinite(got).all():
             worst = float("inf")
+        err = np.where(np.isfinite(err), err, np.inf)
+        violations += int((err > allow).sum())
         if err.size:
             worst = max(worst, float(err.max()))
-            total += float(err.sum())
+            total += float(err[np.isfinite(err)].sum())
             count += err.size
+            sens_max = max(sens_max, float(sens.max()))
         n += got.shape[0]
     if n == 0:
         raise ExportError(f"parity on {source}: no samples")
-    return ParityReport(source, n, worst, total / max(count, 1), mismatches, tol)
+    return ParityReport(source, n, worst, total / max(count, 1), mismatches, tol, sens_max, violations)

@@ -28,6 +28,7 @@ from nr3d_export.onnx_export import (
     main,
     weights_sha256,
 )
+from nr3d_export.onnx_verify import NUDGE, NUDGE_DRAWS, SENSITIVITY_FACTOR
 from nr3d_export.quantize import DEFAULT_RECIPE, _excluded_nodes
 
 from nr3d_serve.errors import ConfigError
@@ -43,8 +44,7 @@ SIZE = (32, 48)
 def small_config(head: str = "act", fusion: str = "add", intrinsics: str = "explicit", **over):
     """The tiny presets shrunk further so that an export takes about a second."""
     cfg = get_config("tiny_diffusion" if head == "diffusion" else "tiny")
-    pol = dataclasses.replace(
-        cfg.policy,
+    fields = dict(
         fusion=fusion,
         intrinsics=intrinsics,
         fov_deg=60.0,
@@ -60,8 +60,8 @@ def small_config(head: str = "act", fusion: str = "add", intrinsics: str = "expl
         down_dims=(16, 32, 64),
         step_embed_dim=16,
         keypoints=8,
-        **over,
     )
+    pol = dataclasses.replace(cfg.policy, **{**fields, **over})
     return dataclasses.replace(cfg, policy=pol)
 
 
@@ -123,13 +123,66 @@ def test_exported_graph_matches_torch(tmp_path: Path, head: str, fusion: str, in
         feeds = observation(batch, seed=batch, head=head)
         got, ref = sess.run(None, feeds)[0], torch_actions(policy, feeds)
         assert got.shape == (batch, 8, 6)
-        np.testing.assert_allclose(got[..., :5], ref[..., :5], atol=1e-4, rtol=0)
+        # the sampler's own amplification of rounding, measured on torch (onnx_verify's docstring); 0 for ACT
+        if head == "diffusion":
+            sens, flips = sampler_sensitivity(policy, feeds, ref)
+        else:
+            sens, flips = np.zeros(ref.shape), np.zeros(ref.shape[:-1], bool)
+        allow = 1e-4 + SENSITIVITY_FACTOR * sens
+        assert np.all(np.abs(got[..., :5] - ref[..., :5]) <= allow[..., :5]), np.abs(got - ref).max()
         assert set(np.unique(got[..., 5])) <= {0.0, 1.0}
-        np.testing.assert_array_equal(got[..., 5], ref[..., 5])
+        assert np.all((got[..., 5] == ref[..., 5]) | flips)
     if intrinsics == "implicit" or fusion == "none":  # the input exists and is ignored
         feeds = observation(1, seed=7, head=head)
         other = {**feeds, "intrinsics": feeds["intrinsics"] * 1.5}
         np.testing.assert_array_equal(sess.run(None, feeds)[0], sess.run(None, other)[0])
+
+
+def sampler_sensitivity(policy, feeds, ref) -> tuple[np.ndarray, np.ndarray]:
+    """Per entry, the largest change to torch's actions when the noise moves by a few ulps, and whether a binary
+    entry flipped under such a nudge."""
+    rng = np.random.default_rng(0)
+    sens, flips = np.zeros(ref.shape), np.zeros(ref.shape[:-1], bool)
+    for _ in range(NUDGE_DRAWS):
+        moved = torch_actions(
+            policy, {**feeds, "noise": feeds["noise"] + NUDGE * rng.standard_normal(feeds["noise"].shape)}
+        )
+        sens = np.maximum(sens, np.abs(moved - ref))
+        flips |= moved[..., 5] != ref[..., 5]
+    return sens, flips
+
+
+def test_diffusion_parity_allows_the_sampler_its_rounding_but_no_more(tmp_path: Path) -> None:
+    """The DDIM sampler multiplies rounding by ~2,000 on entries whose first x_0 estimate is not clipped
+    (onnx_verify's docstring). The check allows each entry what torch's own sampler does under a nudge of a few
+    ulps, which a faithful export passes; a wrong one, even slightly, still fails."""
+    from nr3d_export.onnx_export import _random_batches, _torch_reference, binary_as_probability
+    from nr3d_export.onnx_verify import make_session, parity
+
+    cfg = small_config("diffusion")
+    policy = make_policy(cfg)
+    spec = policy.spec()
+    sess = make_session(build_graph(policy))
+    with binary_as_probability(policy):  # the twin the exporter compares binary dims on
+        prob = make_session(build_graph(policy))
+
+    def check(torch_policy):
+        ref = _torch_reference(torch_policy, spec)
+        return parity(sess, prob, ref, _random_batches(spec, 10, 3), spec.action_kinds, "random")
+
+    faithful = check(policy)
+    assert faithful.ok and faithful.sampler_sensitivity > 0, faithful
+    # the same weights with another DDIM schedule (5 steps where the graph runs 4)
+    other = make_policy(small_config("diffusion", ddim_steps=5))
+    pairs = zip(policy.parameters(), other.parameters(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    assert not check(other).ok
+    # one weight of the noise predictor's last layer off by one part in a thousand
+    nudged = make_policy(cfg)
+    last = [p for n, p in nudged.named_parameters() if n.endswith("weight")][-1]
+    with torch.no_grad():
+        last.mul_(1.001)
+    assert not check(nudged).ok
 
 
 def test_metadata_round_trip(tmp_path: Path) -> None:
@@ -426,8 +479,8 @@ def test_bad_inputs_exit_2_and_write_nothing(checkpoint: Path, tmp_path: Path, c
         assert rc == 2, (kind, err)
         assert str(path) in err and EXPECTED[kind] in err, (kind, err)
         assert set(bad.iterdir()) == before  # no output, no temp files
-    # a failed parity check exits non-zero and writes nothing either
-    cfg = small_config("diffusion")
+    # a failed parity check exits non-zero and writes nothing either (ACT: the bound is --tol alone)
+    cfg = small_config("act")
     ckpt = tmp_path / "d.pt"
     save_checkpoint(ckpt, make_policy(cfg), cfg)
     rc = main([str(ckpt), "--tol", "1e-12"])
