@@ -203,6 +203,20 @@ def test_depth_file_of_the_wrong_shape_is_refused(tmp_path, capsys) -> None:
         viz.build_clouds(rgb, depth, intrinsics_from_fov(48, 64, 45.0), depth, max_depth=-1.0)
 
 
+def _scene_files(tmp_path, rgb, depth) -> list[str]:
+    """The scene as an image file and a depth .npy, and the nr3d-viz arguments that read them (out: o/)."""
+    cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.save(tmp_path / "d.npy", depth)
+    return [
+        "--image",
+        str(tmp_path / "im.png"),
+        "--depth",
+        str(tmp_path / "d.npy"),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+
+
 def test_depth_net_checkpoint_predicts_the_disparity(tmp_path, capsys) -> None:
     import dataclasses
 
@@ -219,16 +233,7 @@ def test_depth_net_checkpoint_predicts_the_disparity(tmp_path, capsys) -> None:
     x = (torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255 - policy.img_mean) / policy.img_std
     with torch.no_grad():
         np.testing.assert_allclose(pred, policy.depth_net(x)[0, 0].numpy(), rtol=1e-5, atol=1e-6)
-    cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    np.save(tmp_path / "d.npy", depth)
-    args = [
-        "--image",
-        str(tmp_path / "im.png"),
-        "--depth",
-        str(tmp_path / "d.npy"),
-        "--out",
-        str(tmp_path / "o"),
-    ]
+    args = _scene_files(tmp_path, rgb, depth)
     assert viz.main([*args, "--depth-net", str(tmp_path / "c.pt")]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert {"gt", "noreal3d_paper", "noreal3d_default"} <= set(printed["files"])
@@ -249,16 +254,7 @@ def test_a_cloud_omitted_this_run_leaves_no_older_file_behind(tmp_path, capsys) 
         policy.depth_net.out.bias.fill_(-1.0)
     save_checkpoint(tmp_path / "neg.pt", policy, cfg)
     rgb, depth, _ = _scene()
-    cv2.imwrite(str(tmp_path / "im.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    np.save(tmp_path / "d.npy", depth)
-    args = [
-        "--image",
-        str(tmp_path / "im.png"),
-        "--depth",
-        str(tmp_path / "d.npy"),
-        "--out",
-        str(tmp_path / "o"),
-    ]
+    args = _scene_files(tmp_path, rgb, depth)
     assert viz.main(args) == 0  # the affine prediction: every cloud, naive.ply among them
     first = json.loads(capsys.readouterr().out)
     assert (tmp_path / "o" / "naive.ply").exists() and "naive" in first["files"]
