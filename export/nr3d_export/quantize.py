@@ -163,7 +163,63 @@ def quantize(
             )
         except Exception as e:
             raise ExportError(f"int8 quantisation ({recipe.name}) failed: {type(e).__name__}: {e}") from e
-        return dst.read_bytes()
+        out = onnx.load(str(dst))
+        topological_sort(out.graph)
+        return out.SerializeToString()
+
+
+def _subgraphs(node: onnx.NodeProto) -> list[onnx.GraphProto]:
+    return [g for a in node.attribute for g in ([a.g] if a.type == onnx.AttributeProto.GRAPH else a.graphs)]
+
+
+def _outer_reads(graph: onnx.GraphProto) -> set[str]:
+    """The names ``graph`` (a Loop or If body) reads from the scopes around it, nested subgraphs included."""
+    local = {i.name for i in graph.input} | {t.name for t in graph.initializer}
+    local |= {o for n in graph.node for o in n.output}
+    reads = {i for n in graph.node for i in n.input if i}
+    for n in graph.node:
+        for g in _subgraphs(n):
+            reads |= _outer_reads(g)
+    return reads - local
+
+
+def topological_sort(graph: onnx.GraphProto) -> None:
+    """Reorder ``graph.node`` in place so that every node comes after the producers of what it reads, the names
+    its subgraphs read from this scope included, keeping the given order wherever it is already valid.
+
+    onnxruntime's quantiser orders nodes by their explicit inputs only. A Loop whose body reads the encoder's
+    output (``enc/cond``) from the main graph could then come before that output's producer, and
+    ``onnx.checker`` refused the int8 file of every diffusion policy."""
+    import heapq
+
+    nodes = list(graph.node)
+    producer = {o: i for i, n in enumerate(nodes) for o in n.output if o}
+    deps: list[set[int]] = []
+    for i, n in enumerate(nodes):
+        reads = {x for x in n.input if x}
+        for g in _subgraphs(n):
+            reads |= _outer_reads(g)
+        deps.append({producer[x] for x in reads if x in producer and producer[x] != i})
+    users: list[list[int]] = [[] for _ in nodes]
+    for i, d in enumerate(deps):
+        for j in d:
+            users[j].append(i)
+    waiting = [len(d) for d in deps]
+    ready = [i for i, w in enumerate(waiting) if w == 0]
+    heapq.heapify(ready)
+    order: list[int] = []
+    while ready:
+        i = heapq.heappop(ready)
+        order.append(i)
+        for u in users[i]:
+            waiting[u] -= 1
+            if waiting[u] == 0:
+                heapq.heappush(ready, u)
+    if len(order) != len(nodes):
+        raise ExportError(f"the int8 graph has a cycle through {len(nodes) - len(order)} nodes")
+    if order != list(range(len(nodes))):
+        del graph.node[:]
+        graph.node.extend(nodes[i] for i in order)
 
 
 def time_model(model: bytes, feeds: Feeds, threads: int, runs: int = 20, warmup: int = 3) -> dict[str, float]:

@@ -288,6 +288,31 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
         assert err.max() <= 0.10 * action_std, err.max()
 
 
+def test_int8_of_a_diffusion_policy_is_a_valid_graph_that_runs(dataset: Path, tmp_path: Path, capsys) -> None:
+    """The Loop body reads the encoder's output from the main graph; the quantiser's node order must still put
+    that producer before the Loop (it did not: onnx.checker refused the int8 file, and the export exited 2)."""
+    cfg = small_config("diffusion")
+    ckpt = tmp_path / "d.pt"
+    save_checkpoint(ckpt, make_policy(cfg), cfg)
+    rc = main([str(ckpt), "--random-samples", "2", "--int8", "--calib", str(dataset), "--calib-samples", "8"])
+    out, err = capsys.readouterr()
+    assert rc == 0, out + err
+    int8 = onnx.load(str(tmp_path / "d.int8.onnx"))
+    onnx.checker.check_model(int8, full_check=True)
+    assert "QLinearConv" in {n.op_type for n in int8.graph.node} and "Loop" in {
+        n.op_type for n in int8.graph.node
+    }
+    s8, s32 = (
+        ort.InferenceSession(str(tmp_path / "d.int8.onnx")),
+        ort.InferenceSession(str(tmp_path / "d.onnx")),
+    )
+    feeds = observation(3, seed=5, head="diffusion")
+    a8, a32 = s8.run(None, feeds)[0], s32.run(None, feeds)[0]
+    assert a8.shape == a32.shape == (3, 8, 6) and np.isfinite(a8).all()
+    lo, hi = stats(6)["action"]["min"].numpy(), stats(6)["action"]["max"].numpy()
+    assert np.all((a8[..., :5] >= lo[:5] - 1e-3) & (a8[..., :5] <= hi[:5] + 1e-3))  # within the clipped range
+
+
 def test_int8_ops_keeps_the_other_operator_types_in_fp32(
     checkpoint: Path, dataset: Path, tmp_path: Path
 ) -> None:
