@@ -110,6 +110,7 @@ def parity(
             moved, moved_p = torch_fn({**feeds, "noise": noise.astype(np.float32)})
             base, other = (ref_p, moved_p) if use_p else (ref, moved)
             sens = np.maximum(sens, np.abs(np.asarray(other, np.float64) - np.asarray(base, np.float64)))
+        sens = np.where(np.isfinite(sens), sens, 0.0)  # a non-finite torch output excuses nothing
         allow = tol + SENSITIVITY_FACTOR * sens
         if use_p:
             (got_p,) = prob_session.run(["actions"], feeds)
