@@ -681,17 +681,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             item()
         return 2
     try:
-        bridge.start()
-        log.info(
-            "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)
-        )
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
+        # Zenoh first: opening a session blocks (~0.5 s) while its connect endpoints are unreachable. Enabled
+        # motors would hear nothing in that time and trip their CAN timeout, a latched fault.
         try:
             session = zenoh.open(zconf)
         except Exception as e:  # zenoh raises its own ZError: report it as a transport failure
             raise TransportError(f"cannot open the zenoh session: {e}") from e
         with session:
+            bridge.start()
+            log.info(
+                "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)
+            )
             node = BridgeNode(bridge, session, args.robot_id)
             log.info(
                 "serving nr3d/%s/{target,estop} -> nr3d/%s/state at %g Hz",

@@ -575,6 +575,37 @@ def test_cli_dry_run_over_zenoh_tracks_targets_reports_state_and_estops():
         assert "SIMULATED motors" in err and "e-stop" in err
 
 
+def test_bridge_started_before_its_zenoh_peer_holds_without_a_fault() -> None:
+    """Opening a zenoh session blocks while its connect endpoint is unreachable (~0.5 s). The bridge used to
+    enable the motors first: they heard nothing for that long, tripped their CAN timeout, and the arm stayed
+    faulted once the service came up. Now the session opens first."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    cmd = [sys.executable, "-m", "nr3d_clients.bridge", "--interface", "virtual", "--channel", "late-peer",
+           "--sim-motors", "--robot-id", "late", "--zenoh-connect", endpoint]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    states: list = []
+    try:
+        time.sleep(2.0)  # nothing listens yet: the bridge's session is still trying to connect
+        assert proc.poll() is None
+        with zenoh.open(zenoh_config(listen=[endpoint])) as peer:
+            peer.declare_subscriber(
+                "nr3d/late/state", lambda s: states.append(protocol.decode_joints(s.payload.to_bytes()))
+            )
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and len(states) < 10:
+                time.sleep(0.05)
+            assert len(states) >= 10, "no state from the bridge"
+            assert {m.status for m in states} == {"holding"}, {m.status for m in states}
+    finally:
+        proc.terminate()
+        _out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert "CAN timeout" not in err, err
+
+
 @pytest.fixture
 def camera_video(tmp_path) -> str:
     import cv2
