@@ -433,6 +433,11 @@ _TRAIN_FIELDS = frozenset(f.name for f in fields(TrainConfig))
 assert not _POLICY_FIELDS & _TRAIN_FIELDS, "override routing needs disjoint field names"
 
 
+def _one_as_tuple(current: Any, v: Any) -> Any:
+    """A single string for a tuple-valued field is a tuple of one (``--set cameras=front``)."""
+    return (v,) if isinstance(current, tuple) and isinstance(v, str) else v
+
+
 def apply_overrides(cfg: Nr3dConfig, **overrides: Any) -> Nr3dConfig:
     """``cfg`` with fields replaced; a key names a PolicyConfig or TrainConfig field (``policy.x`` also works)."""
     pol: dict[str, Any] = {}
@@ -442,9 +447,9 @@ def apply_overrides(cfg: Nr3dConfig, **overrides: Any) -> Nr3dConfig:
         section = key.split(".", 1)[0] if "." in key else None
         v = tuple(v) if isinstance(v, list) else v
         if name in _POLICY_FIELDS and section in (None, "policy"):
-            pol[name] = v
+            pol[name] = _one_as_tuple(getattr(cfg.policy, name), v)
         elif name in _TRAIN_FIELDS and section in (None, "train"):
-            tr[name] = v
+            tr[name] = _one_as_tuple(getattr(cfg.train, name), v)
         else:
             raise ConfigError(
                 f"unknown setting {key!r}; policy settings: {sorted(_POLICY_FIELDS)};"

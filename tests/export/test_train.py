@@ -141,6 +141,11 @@ def test_a_config_may_train_on_a_subset_of_the_dataset_cameras(dataset, tmp_path
     assert b["images"].shape[1] == 1  # one camera's frames, not both
     with torch.no_grad():
         assert ck.policy(b["images"], b["intrinsics"], b["state"]).shape[0] == 2
+    # the same on the command line, as docs/training.md writes it: one name is a tuple of one
+    out2 = tmp_path / "front2.pt"
+    args = [str(dataset), "--out", str(out2), "--steps", "2", "--quiet", *SET_ARGS, "--set", "cameras=front"]
+    assert main(args) == 0
+    assert load_checkpoint(out2).config.policy.cameras == ("front",)
 
 
 def _small_cfg(**kw):
