@@ -532,6 +532,21 @@ def test_cli_reports_the_silent_motor_and_prints_config(capsys):
     assert [m["name"] for m in printed["motors"]] == list(NAMES)
 
 
+def test_the_robot_install_brings_the_documented_usb_adapters_back_ends() -> None:
+    """docs/bridge.md names slcan and gs_usb: python-can needs pyserial and gs-usb for them, which the robot
+    extra installs. Without them a user got 'The serial module is not installed' with the adapter plugged in."""
+    r = subprocess.run(
+        [sys.executable, "-m", "nr3d_clients.bridge", "--interface", "slcan", "--channel", "/dev/nr3d-no-such-tty"],
+        capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "could not open port /dev/nr3d-no-such-tty" in r.stderr and "not installed" not in r.stderr, (
+        r.stderr
+    )
+    import gs_usb  # noqa: F401  (the candleLight back end's module; a device also needs the system's libusb)
+    import usb  # noqa: F401
+
+
 def test_cli_dry_run_over_zenoh_tracks_targets_reports_state_and_estops():
     import zenoh
 
