@@ -11,7 +11,8 @@ File format (TOML or JSON, same keys; see docs/bridge.md)::
     [[motors]] name = "shoulder_pan"  can_id = 1  master_id = 0x11  kp = 8.0  kd = 0.2  lower = -2.2  upper = 2.2
                max_torque = 1.4
 
-``motors`` entries named after a Koch joint inherit that joint's defaults; others must give every field.
+``motors`` entries named after a Koch joint inherit that joint's defaults; others must give every field but
+``p_max``, ``v_max``, ``t_max`` and ``protocol`` (the DM4310's and Damiao's by default).
 """
 
 from __future__ import annotations

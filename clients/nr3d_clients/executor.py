@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import sys
 import threading
 import time
@@ -197,7 +198,8 @@ class ChunkExecutor:
         self._worker_sched: tuple[int, os.sched_param] | None = None
         self._sched_warned = False
         self._retry_after_ns = 0
-        self._failing = 0  # consecutive failed requests (logged once per run of failures)
+        self._failing = 0  # consecutive failed requests (logged once per reason in a run of failures)
+        self._failing_reason = ""
         self._t0_ns: int | None = None  # wall time of tick 0: ticks are t0 + k * period
         self._tick = 0
         self._running = False
@@ -350,11 +352,15 @@ class ChunkExecutor:
         self.stats.request_errors += 1
         self.stats.last_error = f"{type(e).__name__}: {e}"
         self._retry_after_ns = self._clock_ns() + round(self.config.request_retry_s * 1e9)
+        # a run of failures is reported once per reason, not every retry; numbers (ages, seconds) do not make a
+        # new reason, but another cause does: "no arm state" then "the bridge reports 'fault: ...'"
+        reason = re.sub(r"\d+(\.\d+)?", "#", self.stats.last_error)
         if not expected:
             log.error("executor: request failed unexpectedly: %s", self.stats.last_error, exc_info=e)
-        elif self._failing == 0:  # report the first failure of a run of them, not every retry
+        elif self._failing == 0 or reason != self._failing_reason:
             log.warning("executor: no chunk, holding (%s); retrying every %.2f s", self.stats.last_error,
                         self.config.request_retry_s)  # fmt: skip
+        self._failing_reason = reason
         self._failing += 1
 
     # --- one control tick -----------------------------------------------------------------------------------

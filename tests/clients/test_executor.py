@@ -282,6 +282,33 @@ def test_a_ticker_stopped_by_an_error_says_so_when_stopped():
     assert ex.error is None and ex.stop() is ex.stats  # reported once; a second stop() just returns
 
 
+def test_a_run_of_failures_is_logged_once_per_reason(caplog):
+    """Retries are not logged one by one, but a new reason is: a user whose camera first saw no arm state and
+    then a faulted bridge must read the fault, not only the first message."""
+    clock = Clock()
+    fault = TransportError("the bridge reports 'fault: motor 1 over-current'; not asking for actions")
+    errors = itertools.chain(
+        [TransportError(f"arm state is {a} s old") for a in ("0.31", "0.52", "0.73")], itertools.repeat(fault)
+    )
+
+    def observe() -> Observation:
+        raise next(errors)
+
+    ex = ChunkExecutor(
+        TaggedPolicy(make_spec()),
+        observe,
+        lambda a: None,
+        ExecutorConfig(request_retry_s=0.05),
+        clock_ns=clock,
+    )
+    with caplog.at_level("WARNING", logger="nr3d_clients.executor"):
+        tick(ex, clock, 60)
+    logged = [r.getMessage() for r in caplog.records if "no chunk, holding" in r.getMessage()]
+    assert ex.stats.request_errors >= 6
+    assert len(logged) == 2, logged  # the ages differ only in their numbers: one reason
+    assert "0.31 s old" in logged[0] and "fault: motor 1 over-current" in logged[1]
+
+
 def test_failing_policy_is_reported_and_the_arm_holds():
     class Refusing(TaggedPolicy):
         def infer(self, obs):

@@ -217,7 +217,10 @@ class LeRobotWriter:
         self.video = video
         self.codec = codec
         if self.root.exists() and not overwrite:
-            raise DatasetError(f"dataset directory {str(self.root)!r} already exists (pass overwrite=True)")
+            raise DatasetError(
+                f"dataset directory {str(self.root)!r} already exists; expected a new path, or replace it with"
+                " overwrite=True (nr3d-sim record --overwrite)"
+            )
         self.overwrite = overwrite
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = make_temp_dir(self.root.parent, prefix=f".{self.root.name}.partial-")
