@@ -94,12 +94,13 @@ class ServiceProcess:
         service has been ready once, a launch that fails on "address already in use" picks new ports (``url``
         and ``endpoint`` change) and launches again, ``port_tries`` launches in all; a restart keeps its ports.
         """
-        for attempt in range(max(1, port_tries)):
+        tries = max(1, port_tries)
+        for attempt in range(tries):
             try:
                 self._wait_once(timeout_s)
             except TransportError:
                 in_use = "address already in use" in self.log_tail(since=self._log_mark).lower()
-                if self._was_ready or not in_use or attempt == port_tries - 1:
+                if self._was_ready or not in_use or attempt == tries - 1:
                     raise
                 old = self.endpoint
                 self._pick_ports()

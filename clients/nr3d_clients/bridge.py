@@ -685,11 +685,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
         # Zenoh first: opening a session blocks (~0.5 s) while its connect endpoints are unreachable. Enabled
         # motors would hear nothing in that time and trip their CAN timeout, a latched fault.
+        log.info("opening the zenoh session (motors not enabled yet)")
         try:
             session = zenoh.open(zconf)
         except Exception as e:  # zenoh raises its own ZError: report it as a transport failure
             raise TransportError(f"cannot open the zenoh session: {e}") from e
         with session:
+            if stop.is_set():  # Ctrl-C or SIGTERM while the session opened: never enable the motors
+                log.info("stopped before the motors were enabled")
+                return 0
             bridge.start()
             log.info(
                 "all %d motors answered; holding at %s", len(cfg.motors), np.round(bridge.state.positions, 3)

@@ -199,7 +199,7 @@ class ChunkExecutor:
         self._sched_warned = False
         self._retry_after_ns = 0
         self._failing = 0  # consecutive failed requests (logged once per reason in a run of failures)
-        self._failing_reason = ""
+        self._failing_reasons: set[str] = set()  # the reasons logged in this run of failures
         self._t0_ns: int | None = None  # wall time of tick 0: ticks are t0 + k * period
         self._tick = 0
         self._running = False
@@ -333,6 +333,7 @@ class ChunkExecutor:
             if self._failing:
                 log.warning("executor: chunks again after %d failed requests", self._failing)
                 self._failing = 0
+                self._failing_reasons.clear()
         finally:
             self._inflight.clear()
 
@@ -357,10 +358,10 @@ class ChunkExecutor:
         reason = re.sub(r"\d+(\.\d+)?", "#", self.stats.last_error)
         if not expected:
             log.error("executor: request failed unexpectedly: %s", self.stats.last_error, exc_info=e)
-        elif self._failing == 0 or reason != self._failing_reason:
+        elif reason not in self._failing_reasons:
             log.warning("executor: no chunk, holding (%s); retrying every %.2f s", self.stats.last_error,
                         self.config.request_retry_s)  # fmt: skip
-        self._failing_reason = reason
+        self._failing_reasons.add(reason)
         self._failing += 1
 
     # --- one control tick -----------------------------------------------------------------------------------

@@ -532,6 +532,30 @@ def test_cli_reports_the_silent_motor_and_prints_config(capsys):
     assert [m["name"] for m in printed["motors"]] == list(NAMES)
 
 
+def test_a_stop_while_the_zenoh_session_opens_never_enables_the_motors() -> None:
+    """Ctrl-C or SIGTERM before the motors were enabled (the session opening, ~0.5 s against an unreachable
+    endpoint) ends the bridge without enabling them; it used to energise the arm and then let it go limp."""
+    import signal
+
+    cmd = [sys.executable, "-m", "nr3d_clients.bridge", "--interface", "virtual", "--channel", "stop-early",
+           "--sim-motors", "--robot-id", "early", "--zenoh-connect", f"tcp/127.0.0.1:{_free_port()}"]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    lines = []
+    try:
+        for line in proc.stderr:  # the log line just before zenoh.open
+            lines.append(line)
+            if "opening the zenoh session" in line:
+                proc.send_signal(signal.SIGINT)
+                break
+        rest = proc.communicate(timeout=30)[1]
+    finally:
+        proc.kill()
+    err = "".join(lines) + rest
+    assert proc.returncode == 0, err
+    assert "stopped before the motors were enabled" in err and "motors answered" not in err, err
+
+
 def test_the_robot_install_brings_the_documented_usb_adapters_back_ends() -> None:
     """docs/bridge.md names slcan and gs_usb: python-can needs pyserial and gs-usb for them, which the robot
     extra installs. Without them a user got 'The serial module is not installed' with the adapter plugged in."""

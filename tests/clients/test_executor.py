@@ -307,6 +307,13 @@ def test_a_run_of_failures_is_logged_once_per_reason(caplog):
     assert ex.stats.request_errors >= 6
     assert len(logged) == 2, logged  # the ages differ only in their numbers: one reason
     assert "0.31 s old" in logged[0] and "fault: motor 1 over-current" in logged[1]
+    # two causes that alternate are still two reasons, not a warning per retry
+    caplog.clear()
+    errors = itertools.cycle([TransportError("no arm state yet"), TransportError("camera 'top': no frame")])
+    with caplog.at_level("WARNING", logger="nr3d_clients.executor"):
+        tick(ex, clock, 60)
+    logged = [r.getMessage() for r in caplog.records if "no chunk, holding" in r.getMessage()]
+    assert ex.stats.request_errors >= 20 and len(logged) == 2, logged
 
 
 def test_failing_policy_is_reported_and_the_arm_holds():

@@ -459,7 +459,7 @@ def test_remote_clients_stay_light() -> None:
     assert r.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("way", ["start", "launch_then_wait"])
+@pytest.mark.parametrize("way", ["start", "launch_then_wait", "no_retries"])
 def test_a_port_taken_before_the_first_start_is_replaced(
     models: dict[str, Path], tmp_path: Path, way: str
 ) -> None:
@@ -477,6 +477,11 @@ def test_a_port_taken_before_the_first_start_is_replaced(
         taken = holder.getsockname()[1]
         svc.http_port, svc.url = taken, f"http://127.0.0.1:{taken}"
         try:
+            if way == "no_retries":  # port_tries <= 0 is one launch: it fails, and nothing is left running
+                with pytest.raises(TransportError, match="address already in use"):
+                    svc.start(port_tries=0)
+                assert svc.proc is not None and svc.proc.poll() is not None and svc.http_port == taken
+                return
             if way == "start":
                 svc.start()
             else:
