@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 # Bridge status words (nr3d-bridge's mode) in which a new target is acted on; "disabled" (watchdog) re-arms.
 BRIDGE_READY = ("ok", "holding", "tracking", "disabled")
+RECONNECT_S = 0.5  # first wait before reopening a stream or device that dropped (then doubling, up to 5 s)
 STREAM_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://", "udp://", "tcp://", "rtmp://")
 
 
@@ -90,8 +91,9 @@ class CaptureSource(FrameSource):
 
     Only the grab thread touches the capture once it runs, and it releases the capture itself when it ends:
     releasing it while a ``read`` is blocked inside OpenCV (a stalled stream) crashes the process. Streams are
-    opened with FFmpeg open and read timeouts of ``stream_timeout_s``, so a stream silent that long ends the
-    grab (``read`` then reports "read failed"; reopen the source to reconnect); devices rely on OpenCV's V4L2
+    opened with FFmpeg open and read timeouts of ``stream_timeout_s``, so a read of a stream silent that long
+    fails. A stream or device whose read fails is reopened by the grab thread until it delivers again (reads time
+    out meanwhile, and frames resume by themselves; ``_reconnect``); devices rely on OpenCV's V4L2
     select timeout (``OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT``, 10 s). :meth:`close` returns within about half a
     second whatever the camera does; a thread still blocked releases the capture on its way out.
     """
@@ -175,7 +177,12 @@ class CaptureSource(FrameSource):
             if not ok or bgr is None:
                 if self.kind == "video" and self.loop and self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0):
                     continue
-                return "reached the end of the file" if self.kind == "video" else "read failed"
+                if self.kind == "video":
+                    return "reached the end of the file"
+                ended = self._reconnect()  # a stream or device that dropped: open it again until it answers
+                if ended is not None:
+                    return ended
+                continue
             if self._period_s:  # play files at their own rate, like a camera would deliver them
                 time.sleep(max(0.0, next_t - time.monotonic()))
                 next_t = max(next_t + self._period_s, time.monotonic() - self._period_s)
@@ -184,6 +191,33 @@ class CaptureSource(FrameSource):
                 self._frame = (rgb, time.time_ns())
                 self._count += 1
                 self._cond.notify_all()
+        return "closed"
+
+    def _reconnect(self) -> str | None:
+        """After a failed read of a stream or device: release it, then reopen it every ``RECONNECT_S`` (doubling
+        up to 5 s) until it delivers a frame of the first frame's size. Reads meanwhile time out (the arm holds);
+        frames resume by themselves. Returns None once reconnected, or why the grab ends (closed, another size)."""
+        h, w = self._frame[0].shape[:2] if self._frame is not None else (0, 0)
+        log.warning("camera %r (%s %r): read failed; reconnecting", self.name, self.kind, self.target)
+        wait_s, tries = RECONNECT_S, 0
+        while not self._closed:
+            self._cap.release()
+            with self._cond:
+                self._cond.wait(wait_s)  # close() wakes it
+            if self._closed:
+                return "closed"
+            tries += 1
+            self._cap = _open_capture(self.target, self.kind, self.stream_timeout_s)
+            ok, bgr = self._cap.read() if self._cap.isOpened() else (False, None)
+            if ok and bgr is not None:
+                if bgr.shape[:2] != (h, w):
+                    return (
+                        f"reconnected after {tries} tries, but it delivers {bgr.shape[1]}x{bgr.shape[0]} frames"
+                        f" where it delivered {w}x{h} (the intrinsics are for that size); restart the camera"
+                    )
+                log.warning("camera %r: reconnected after %d tries", self.name, tries)
+                return None
+            wait_s = min(2 * wait_s, 5.0)
         return "closed"
 
     def read(self) -> tuple[np.ndarray, int]:
@@ -442,6 +476,12 @@ class StateListener:
         if age > self.max_age_s:
             raise TransportError(
                 f"arm state on nr3d/{self.robot_id}/state is {age:.2f} s old (max {self.max_age_s})"
+            )
+        measured = (protocol.now_ns() - msg.stamp_ns) / 1e9  # the bridge stamps on the wall clock (NTP)
+        if msg.stamp_ns > 0 and measured > self.max_age_s:  # late in transit: arrived now, measured long ago
+            raise TransportError(
+                f"arm state on nr3d/{self.robot_id}/state was measured {measured:.2f} s ago by its stamp (max"
+                f" {self.max_age_s}); a delayed link, or this host's clock and the bridge's disagree (NTP)"
             )
         if msg.status.split(":")[0] not in BRIDGE_READY:  # e-stopped, faulted, closed: no point asking
             raise TransportError(f"the bridge reports {msg.status!r}; not asking for actions")

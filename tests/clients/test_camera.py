@@ -248,6 +248,55 @@ print(json.dumps({"error": err, "close_s": close_s, "grabbing": src.grabbing}))
 """
 
 
+def test_a_stream_that_drops_is_reopened_and_frames_resume():
+    """An IP camera that closes its connection (a reboot, a Wi-Fi drop) and comes back: reads time out while it
+    is gone (the arm holds), then frames resume without restarting nr3d-camera. It used to end the grab for good
+    ("stopped delivering: read failed") and control never came back."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    connections = []
+
+    def camera() -> None:
+        for visit in range(2):  # the first connection drops after a few frames; the second keeps serving
+            conn, _ = srv.accept()
+            connections.append(visit)
+            with conn, contextlib.suppress(OSError):
+                conn.recv(65536)
+                conn.sendall(
+                    b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace; boundary=frame\r\n\r\n"
+                )
+                for i in range(5 if visit == 0 else 400):
+                    j = _jpeg(i)
+                    conn.sendall(
+                        b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n%s\r\n"
+                        % (len(j), j)
+                    )
+                    time.sleep(0.02)
+            if visit == 0:
+                time.sleep(1.0)  # down for a second
+
+    threading.Thread(target=camera, daemon=True).start()
+    src = open_source(
+        f"http://127.0.0.1:{port}/cam", "front", fov_deg=60, timeout_s=0.3, stream_timeout_s=3.0
+    )
+    try:
+        timeouts, frames_after = 0, 0
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and frames_after < 5:
+            try:
+                src.read()
+                if len(connections) == 2:
+                    frames_after += 1
+            except TransportError as e:
+                assert "delivered no new frame" in str(e), e  # not "stopped delivering"
+                timeouts += 1
+        assert len(connections) == 2 and frames_after >= 5, (connections, frames_after)
+        assert timeouts >= 1  # while it was down, reads failed (the executor holds the arm then)
+    finally:
+        src.close()
+        srv.close()
+
+
 def test_closing_a_stalled_source_never_releases_the_capture_under_a_read_in_progress():
     """MJPEG through a FIFO that stops sending (the reviewer's crash): close() must not release the capture
     while the grab thread is blocked in its read; when the stream resumes, that read returns into a live
@@ -329,6 +378,13 @@ def test_arm_state_reaches_the_policy_in_its_own_joint_order_whatever_the_bridge
             with pytest.raises(ConfigError, match="does not match the policy") as e:
                 listener.positions()
             assert str(list(names)) in str(e.value) and str(list(policy_names)) in str(e.value)
+        # a state that arrives now but was measured 2 s ago (held up in a paused hub) is stale by its stamp
+        old = protocol.JointsMessage(
+            "koch1", protocol.now_ns() - 2_000_000_000, bridge_order, np.zeros(6), seq=5
+        )
+        _publish_state_until_received(pub, listener, old)
+        with pytest.raises(TransportError, match=r"measured 2\.\d\d s ago by its stamp"):
+            listener.positions()
     finally:
         pub.undeclare()
         listener.close()
