@@ -554,7 +554,9 @@ class BridgeNode:
         self.rejected = 0
         self.last_error = ""
         self._seq = 0
-        self._pub = session.declare_publisher(f"{self.key}/state")
+        # express: each state leaves at once instead of waiting in zenoh's batch (the camera's next frame reads
+        # it, and the last one, "closed", must be out before the session closes)
+        self._pub = session.declare_publisher(f"{self.key}/state", express=True)
         self._subs = [
             session.declare_subscriber(f"{self.key}/target", self._on_target),
             session.declare_subscriber(f"{self.key}/estop", self._on_estop),
@@ -708,7 +710,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 node.run(stop)
             finally:
-                node.close()
+                try:  # release the motors first, then tell the robot's other processes (status "closed")
+                    bridge.close()
+                    node.publish(bridge.state)
+                finally:
+                    node.close()
     except Nr3dError as e:
         print(f"nr3d-bridge: {e}", file=sys.stderr)
         return 2

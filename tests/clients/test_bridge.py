@@ -612,6 +612,24 @@ def test_cli_dry_run_over_zenoh_tracks_targets_reports_state_and_estops():
             _out, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
         assert "SIMULATED motors" in err and "e-stop" in err
+        assert states[-1].status == "estopped"  # the last word after SIGTERM: the latched e-stop, released
+
+    # a bridge stopped while holding says so last: "closed", so the camera reports it instead of old state
+    with zenoh.open(zenoh_config(listen=[endpoint])) as executor:
+        executor.declare_subscriber(
+            "nr3d/dry/state", lambda s: states.append(protocol.decode_joints(s.payload.to_bytes()))
+        )
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        try:
+            assert wait_for(lambda m: m.status == "holding", 30)
+        finally:
+            proc.terminate()
+            _out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        deadline = time.monotonic() + 2
+        while time.monotonic() < deadline and states[-1].status != "closed":
+            time.sleep(0.02)
+        assert states[-1].status == "closed", states[-1].status
 
 
 def test_bridge_started_before_its_zenoh_peer_holds_without_a_fault() -> None:
