@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -673,6 +674,10 @@ def _wait_for_spec(remote: Any, timeout_s: float) -> PolicySpec:
             time.sleep(0.2)
 
 
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``nr3d-camera``: returns 0 after ``--duration``/Ctrl-C, 2 on a configuration or connection error."""
     from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
@@ -722,6 +727,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             spec.model_id,
             args.mode,
         )
+        if threading.current_thread() is threading.main_thread():  # SIGTERM (systemd, docker stop) as Ctrl-C
+            signal.signal(signal.SIGTERM, _interrupt)
         with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C ends the run; the summary is still printed
             ex.run(duration_s=args.duration)
         stats = ex.stop()

@@ -441,6 +441,40 @@ def test_real_robot_reads_its_cameras_and_the_bridge_state(video):
         motor_bus.shutdown()
 
 
+def test_nr3d_camera_stopped_with_sigterm_ends_cleanly_with_its_summary(video, tmp_path):
+    """systemd and docker stop a process with SIGTERM: nr3d-camera ends its run as on Ctrl-C (exit 0, the
+    summary printed, the cameras closed) instead of dying with code 143 and no summary."""
+    import signal
+
+    from nr3d_serve.process import ServiceProcess
+
+    with ServiceProcess(
+        log_path=tmp_path / "service.log", clean_env=True
+    ) as svc:  # the bundled default policy
+        cams = [c["name"] for c in svc.get_json("/v1/policy")["cameras"]]
+        cmd = [sys.executable, "-m", "nr3d_clients.camera", "--robot-id", "sigterm", "--zenoh-connect",
+               svc.endpoint, "--fov", "60", "--loop"]  # fmt: skip
+        for _ in cams:
+            cmd += ["--source", str(video)]
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        try:
+            deadline = time.monotonic() + 30
+            err_lines = []
+            for line in proc.stderr:  # started: the spec was read and the executor runs
+                err_lines.append(line)
+                if "nr3d-camera: robot 'sigterm'" in line or time.monotonic() > deadline:
+                    break
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
+            out, rest = proc.communicate(timeout=30)
+        finally:
+            proc.kill()
+    assert proc.returncode == 0, "".join(err_lines) + rest
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert "request_errors" in summary  # no bridge publishes state here: no frame was sent, and it says so
+
+
 def test_the_robot_side_never_imports_torch_or_onnxruntime():
     import subprocess
     import sys
