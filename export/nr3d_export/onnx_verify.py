@@ -80,6 +80,24 @@ def make_session(
     return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
 
 
+def sampler_sensitivity(
+    run: Callable[[Feeds], np.ndarray],
+    feeds: Feeds,
+    base: np.ndarray,
+    rng: np.random.Generator,
+    draws: int = NUDGE_DRAWS,
+) -> np.ndarray:
+    """Per entry, the largest change ``draws`` nudges of ``feeds["noise"]`` (``NUDGE`` x N(0, 1) each) make to
+    ``run``'s output against ``base`` (its output on ``feeds``); zeros when the feeds carry no noise (ACT). A
+    non-finite change counts as 0: it excuses nothing."""
+    sens = np.zeros(np.shape(base))
+    for _ in range(draws if "noise" in feeds else 0):
+        noise = (feeds["noise"] + NUDGE * rng.standard_normal(feeds["noise"].shape)).astype(np.float32)
+        moved = run({**feeds, "noise": noise})
+        sens = np.maximum(sens, np.abs(np.asarray(moved, np.float64) - np.asarray(base, np.float64)))
+    return np.where(np.isfinite(sens), sens, 0.0)
+
+
 def parity(
     session: ort.InferenceSession,
     prob_session: ort.InferenceSession | None,
@@ -104,13 +122,10 @@ def parity(
         if got.shape != ref.shape:
             raise ExportError(f"onnxruntime gave actions of shape {got.shape}, torch {ref.shape}")
         use_p = prob_session is not None and ref_p is not None
-        sens = np.zeros(ref.shape)
-        for _ in range(nudge_draws if "noise" in feeds else 0):
-            noise = feeds["noise"] + NUDGE * rng.standard_normal(feeds["noise"].shape)
-            moved, moved_p = torch_fn({**feeds, "noise": noise.astype(np.float32)})
-            base, other = (ref_p, moved_p) if use_p else (ref, moved)
-            sens = np.maximum(sens, np.abs(np.asarray(other, np.float64) - np.asarray(base, np.float64)))
-        sens = np.where(np.isfinite(sens), sens, 0.0)  # a non-finite torch output excuses nothing
+        pick = 1 if use_p else 0  # binary dims compared as probabilities when there is a twin
+        sens = sampler_sensitivity(
+            lambda f, pick=pick: torch_fn(f)[pick], feeds, (ref_p if use_p else ref), rng, nudge_draws
+        )
         allow = tol + SENSITIVITY_FACTOR * sens
         if use_p:
             (got_p,) = prob_session.run(["actions"], feeds)

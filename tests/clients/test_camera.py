@@ -448,9 +448,8 @@ def test_nr3d_camera_stopped_with_sigterm_ends_cleanly_with_its_summary(video, t
 
     from nr3d_serve.process import ServiceProcess
 
-    with ServiceProcess(
-        log_path=tmp_path / "service.log", clean_env=True
-    ) as svc:  # the bundled default policy
+    # the service serves its bundled default policy
+    with ServiceProcess(log_path=tmp_path / "service.log", clean_env=True) as svc:
         cams = [c["name"] for c in svc.get_json("/v1/policy")["cameras"]]
         cmd = [sys.executable, "-m", "nr3d_clients.camera", "--robot-id", "sigterm", "--zenoh-connect",
                svc.endpoint, "--fov", "60", "--loop"]  # fmt: skip

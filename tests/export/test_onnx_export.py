@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import functools
 import os
 import subprocess
 import sys
@@ -28,7 +29,7 @@ from nr3d_export.onnx_export import (
     main,
     weights_sha256,
 )
-from nr3d_export.onnx_verify import NUDGE, NUDGE_DRAWS, SENSITIVITY_FACTOR
+from nr3d_export.onnx_verify import SENSITIVITY_FACTOR, sampler_sensitivity
 from nr3d_export.quantize import DEFAULT_RECIPE, _excluded_nodes
 
 from nr3d_serve.errors import ConfigError
@@ -124,13 +125,12 @@ def test_exported_graph_matches_torch(tmp_path: Path, head: str, fusion: str, in
         got, ref = sess.run(None, feeds)[0], torch_actions(policy, feeds)
         assert got.shape == (batch, 8, 6)
         # the sampler's own amplification of rounding, measured on torch (onnx_verify's docstring); 0 for ACT
-        if head == "diffusion":
-            sens, flips = sampler_sensitivity(policy, feeds, ref)
-        else:
-            sens, flips = np.zeros(ref.shape), np.zeros(ref.shape[:-1], bool)
+        run = functools.partial(torch_actions, policy)
+        sens = sampler_sensitivity(run, feeds, ref, np.random.default_rng(0))
         allow = 1e-4 + SENSITIVITY_FACTOR * sens
         assert np.all(np.abs(got[..., :5] - ref[..., :5]) <= allow[..., :5]), np.abs(got - ref).max()
         assert set(np.unique(got[..., 5])) <= {0.0, 1.0}
+        flips = sens[..., 5] > 0.5  # a nudge flipped torch's own thresholded gripper there
         assert np.all((got[..., 5] == ref[..., 5]) | flips)
     if intrinsics == "implicit" or fusion == "none":  # the input exists and is ignored
         feeds = observation(1, seed=7, head=head)
@@ -138,21 +138,7 @@ def test_exported_graph_matches_torch(tmp_path: Path, head: str, fusion: str, in
         np.testing.assert_array_equal(sess.run(None, feeds)[0], sess.run(None, other)[0])
 
 
-def sampler_sensitivity(policy, feeds, ref) -> tuple[np.ndarray, np.ndarray]:
-    """Per entry, the largest change to torch's actions when the noise moves by a few ulps, and whether a binary
-    entry flipped under such a nudge."""
-    rng = np.random.default_rng(0)
-    sens, flips = np.zeros(ref.shape), np.zeros(ref.shape[:-1], bool)
-    for _ in range(NUDGE_DRAWS):
-        moved = torch_actions(
-            policy, {**feeds, "noise": feeds["noise"] + NUDGE * rng.standard_normal(feeds["noise"].shape)}
-        )
-        sens = np.maximum(sens, np.abs(moved - ref))
-        flips |= moved[..., 5] != ref[..., 5]
-    return sens, flips
-
-
-def test_diffusion_parity_allows_the_sampler_its_rounding_but_no_more(tmp_path: Path) -> None:
+def test_diffusion_parity_allows_the_sampler_its_rounding_but_no_more() -> None:
     """The DDIM sampler multiplies rounding by ~2,000 on entries whose first x_0 estimate is not clipped
     (onnx_verify's docstring). The check allows each entry what torch's own sampler does under a nudge of a few
     ulps, which a faithful export passes; a wrong one, even slightly, still fails."""
