@@ -8,6 +8,7 @@ File format (TOML or JSON, same keys; see docs/bridge.md)::
 
     interface = "socketcan"   channel = "can0"   bitrate = 1000000   control_hz = 30
     [safety]  max_step = 0.1  max_velocity = 2.0  watchdog_hold_s = 0.5  watchdog_disable_s = 5.0
+              can_timeout_s = 0.2
     [[motors]] name = "shoulder_pan"  can_id = 1  master_id = 0x11  kp = 8.0  kd = 0.2  lower = -2.2  upper = 2.2
                max_torque = 1.4
 
@@ -25,6 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from nr3d_clients.motors import mit
 from nr3d_clients.motors.base import MotorSpec, check_motor_ids
 from nr3d_serve.errors import ConfigError, SafetyError
 from nr3d_serve.spec import KOCH_JOINTS
@@ -65,6 +67,11 @@ KOCH_TORQUE_LIMITS = {
     "gripper": 0.5,
 }
 KOCH_MASTER_OFFSET = 0x10  # Damiao convention: reply id = motor id + 0x10
+# The motors' own CAN timeout (RID 9) the bridge writes at start. 0.2 s is 6 periods at the default 30 Hz:
+# a late tick (46 ms worst measured in bench/bridge_tick.py under CPU contention) plus a period is ~80 ms,
+# well inside it, while a dead bridge leaves the arm energised on its last command for at most 0.2 s.
+DEFAULT_CAN_TIMEOUT_S = 0.2
+MIN_CAN_TIMEOUT_PERIODS = 3  # a shorter timeout would trip on a healthy bridge's jitter
 
 
 def _positive(where: str, name: str, v: Any) -> float:
@@ -136,6 +143,11 @@ class SafetyConfig:
     -> hold the measured position; ``watchdog_disable_s``: -> disable the motors. ``start_margin``: how far
     (rad) outside the joint range a measured start position may be before start refuses (a wrong zero).
     ``max_missed_replies``: consecutive ticks a motor may fail to answer before it counts as lost.
+    ``can_timeout_s``: the motors' own watchdog (Damiao RID 9), written by the bridge at every start before
+    it enables anything: a motor that hears no command for this long turns its torque off by itself (the
+    bridge died, the adapter was unplugged). It cannot be turned off (0 is refused like every other limit);
+    it must be at least ``MIN_CAN_TIMEOUT_PERIODS`` control periods (checked by :class:`BridgeConfig`) and
+    fit RID 9's uint32 count of 50 µs (at most ~59.6 h).
     """
 
     joint_limits: JointLimits
@@ -146,6 +158,7 @@ class SafetyConfig:
     watchdog_disable_s: float = 5.0
     start_margin: float = 0.1
     max_missed_replies: int = 3
+    can_timeout_s: float = DEFAULT_CAN_TIMEOUT_S
 
     def __post_init__(self) -> None:
         for k in (
@@ -157,6 +170,19 @@ class SafetyConfig:
             "start_margin",
         ):
             _positive("safety", k, getattr(self, k))
+        to = self.can_timeout_s
+        if isinstance(to, (int, float)) and not isinstance(to, bool) and to == 0:
+            raise SafetyError(
+                "safety: can_timeout_s=0 is invalid: the motors' own CAN timeout cannot be turned off; expected"
+                f" a finite number of seconds > 0, at least {MIN_CAN_TIMEOUT_PERIODS} control periods"
+                f" (default {DEFAULT_CAN_TIMEOUT_S})"
+            )
+        _positive("safety", "can_timeout_s", to)
+        if not 1 <= round(to / mit.CAN_TIMEOUT_UNIT_S) <= mit.UINT32_MAX:
+            raise SafetyError(
+                f"safety: can_timeout_s={to!r} is invalid: expected {mit.CAN_TIMEOUT_UNIT_S:g} s to"
+                f" {mit.UINT32_MAX * mit.CAN_TIMEOUT_UNIT_S:g} s (RID 9 counts 50 µs units in a uint32)"
+            )
         if self.watchdog_disable_s <= self.watchdog_hold_s:
             raise SafetyError(
                 f"safety: watchdog_disable_s={self.watchdog_disable_s!r} must exceed "
@@ -219,6 +245,13 @@ class BridgeConfig:
                 _positive("bridge", k, getattr(self, k))
             except SafetyError as e:
                 raise ConfigError(str(e)) from None
+        shortest = MIN_CAN_TIMEOUT_PERIODS / self.control_hz
+        if self.safety.can_timeout_s < shortest * (1 - 1e-9):
+            raise SafetyError(
+                f"bridge: can_timeout_s={self.safety.can_timeout_s!r} is too short for control_hz="
+                f"{self.control_hz!r}: expected at least {MIN_CAN_TIMEOUT_PERIODS} control periods"
+                f" ({shortest:.4g} s), or the motors would turn their torque off between two healthy ticks"
+            )
         if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int) or self.bitrate <= 0:
             raise ConfigError(f"bridge: bitrate={self.bitrate!r} must be a positive integer (bit/s)")
         if not self.interface or not isinstance(self.interface, str):
@@ -386,8 +419,9 @@ def koch_bridge_config(**overrides: Any) -> BridgeConfig:
     """
     cfg = bridge_config_from_dict({})
     safety_kw = {k: overrides.pop(k) for k in list(overrides) if k in _SAFETY_KEYS or k == "joint_limits"}
+    # one replace with the top-level fields, so can_timeout_s is checked against the new control_hz
     if safety_kw:
-        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **safety_kw))
+        overrides["safety"] = dataclasses.replace(cfg.safety, **safety_kw)
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
 
 

@@ -157,6 +157,8 @@ class Bridge:
         self._target_stamp = -math.inf
         self._fresh_s = -math.inf  # when the watchdog was last fed (a target, or start)
         self._last_tick: float | None = None
+        self._warned_no_registers = False
+        self._logged_timeouts = False
         self.rejected_targets = 0
         self.last_rejection = ""
         self.limit_events = {"range": 0, "step": 0, "velocity": 0, "torque": 0}
@@ -188,13 +190,14 @@ class Bridge:
             )
 
     def start(self) -> JointState:
-        """Check every motor answers, read where the arm is, hold there, enable, hold again.
+        """Check every motor answers, read where the arm is, set the motors' own CAN timeout (``can_timeout_s``,
+        Damiao RID 9), hold there, enable, hold again.
 
-        Raises MotorError naming every motor that does not answer or reports a fault, SafetyError when the arm
-        is measured outside its configured range (a wrong zero). Either way every motor is left released
-        (zero gains, disabled) and the bridge idle: the probe's zero-gain frames have already made a running
-        arm limp, and a half-started bridge must not go on sending its old hold point.
-        """
+        Raises MotorError naming every motor that does not answer, reports a fault or does not take the CAN
+        timeout, SafetyError when the arm is measured outside its configured range (a wrong zero). Either way
+        every motor is left released (zero gains, disabled) and the bridge idle: the probe's zero-gain frames
+        have already made a running arm limp, and a half-started bridge must not go on sending its old hold
+        point."""
         with self._lock:
             if self._mode in LATCHED:
                 raise SafetyError(f"bridge is {self._mode} ({'; '.join(self._faults)}); call reset() first")
@@ -374,8 +377,68 @@ class Bridge:
             fb = {**fb, **self._probe_all()}
         return fb
 
+    def _set_can_timeouts(self) -> None:
+        """Write ``can_timeout_s`` into every motor's own CAN timeout (Damiao RID 9) and check each echo.
+
+        Before every enable (start, reset, re-arm): a motor power-cycled since the last start is back on the
+        value in its flash. Nothing is saved to flash. Up to 3 tries within ``start_timeout_s``; a motor that
+        does not answer or echoes another value -> MotorError naming it, and nothing is enabled."""
+        seconds = self.config.safety.can_timeout_s
+        units = mit.can_timeout_units(seconds)
+        capable = [n for n in self.names if get_protocol(self._mb.motors[n].protocol).has_registers]
+        without = [n for n in self.names if n not in capable]
+        if without and not self._warned_no_registers:
+            self._warned_no_registers = True
+            log.warning(
+                "motor(s) %s have no register access: their own command timeout (what stops them when the"
+                " bridge dies) is NOT set by the bridge; set it with the vendor's tool",
+                ", ".join(self._describe(n) for n in without),
+            )
+        if not capable:
+            return
+        total = self.config.start_timeout_s
+        echoed: dict[str, int] = {}
+        bad_before = self._mb.bad_replies
+        for _ in range(3):
+            missing = [n for n in capable if n not in echoed]
+            if not missing:
+                break
+            echoed.update(
+                self._mb.write_registers(mit.RID_CAN_TIMEOUT, dict.fromkeys(missing, units), total / 3)
+            )
+        what = f"RID {mit.RID_CAN_TIMEOUT} (CAN timeout) = {units} x 50 µs = {seconds:g} s"
+        silent = [n for n in capable if n not in echoed]
+        if silent:
+            bad = (
+                f"; last malformed reply: {self._mb.last_bad_reply}"
+                if self._mb.bad_replies > bad_before
+                else ""
+            )
+            raise MotorError(
+                "motor(s) "
+                + ", ".join(self._describe(n) for n in silent)
+                + f" did not answer the register write {what} within {total} s{bad}; nothing was enabled:"
+                " check the firmware supports register access on 0x7FF (or the protocol setting)"
+            )
+        wrong = [
+            f"{self._describe(n)} holds {echoed[n]} ({mit.can_timeout_seconds(echoed[n]):g} s)"
+            for n in capable
+            if echoed[n] != units
+        ]
+        if wrong:
+            raise MotorError(
+                f"register write {what} refused: motor(s) {', '.join(wrong)} after the write; nothing was enabled"
+            )
+        level = logging.DEBUG if self._logged_timeouts else logging.INFO  # once, not every episode's start
+        self._logged_timeouts = True
+        log.log(
+            level, "motors' own command timeout (RID 9) set to %g s on %d motor(s)", seconds, len(capable)
+        )
+
     def _arm_at(self, q: np.ndarray, now: float) -> None:
-        """Hold-position command BEFORE enable (a motor re-runs its last command on enable: the "kick")."""
+        """The motors' own CAN timeout first, then a hold-position command BEFORE enable (a motor re-runs its
+        last command on enable: the "kick"), enable, hold again."""
+        self._set_can_timeouts()
         hold = [mit.MitCommand(p=float(q[i]), v=0.0, kp=self._kp[i], kd=self._kd[i]) for i in range(self._n)]
         t = self.config.reply_timeout_s
         for i, n in enumerate(self.names):

@@ -143,7 +143,9 @@ class SimRobotConfig:
     )
     # The motors' CAN timeout counts *sim* time. On a starved host the real-time runner falls behind and then
     # catches up in a burst, so sim time can jump by more than 0.2 s between two commands sent on the wall
-    # clock; 0.5 s keeps the firmware's protection without tripping on the simulator's own lag.
+    # clock; 0.5 s keeps the firmware's protection without tripping on the simulator's own lag. It is both the
+    # sim motors' power-on value and the bridge's ``can_timeout_s`` (which the bridge writes at every start),
+    # unless ``bridge_overrides`` names one.
     can_timeout_s: float = 0.5
     bridge_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -172,9 +174,8 @@ class SimRobot(_BridgeRobot):
         )
         self.sim.torque_source = self.bank
         self.bank.start()
-        self.bridge_config = koch_bridge_config(
-            interface="virtual", channel=channel, **dict(cfg.bridge_overrides)
-        )
+        overrides = {"can_timeout_s": cfg.can_timeout_s, **dict(cfg.bridge_overrides)}
+        self.bridge_config = koch_bridge_config(interface="virtual", channel=channel, **overrides)
         joints = joint_names(spec.action_names)  # LeRobot names: "<joint>.pos"
         if joints != self.bridge_config.names:
             raise ConfigError(

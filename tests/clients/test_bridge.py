@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import math
 import os
 import socket
@@ -47,13 +48,15 @@ LIM = mit.MitLimits(12.5, 30.0, 10.0)
 class Arm:
     """Koch sim motors + a trivial plant (I qdd = tau - b qd per joint) + a bridge + a bus sniffer."""
 
-    def __init__(self, q0=Q0, **overrides):
+    def __init__(self, q0=Q0, power_on_timeout_s: float = 0.2, **overrides):
         ch = f"arm-{next(_channels)}"
         self.t = 0.0
         self.lock = threading.Lock()
         bus = lambda: can.Bus(interface="virtual", channel=ch, ignore_config=True)  # noqa: E731
         self.buses = [bus(), bus(), bus()]
-        self.bank = SimMotorBank(self.buses[0], koch_sim_motor_configs(can_timeout_s=0.2), clock=self.clock)
+        # power_on_timeout_s: the motors' CAN timeout (RID 9) from their flash, until the bridge writes its own
+        sims = koch_sim_motor_configs(can_timeout_s=power_on_timeout_s)
+        self.bank = SimMotorBank(self.buses[0], sims, clock=self.clock)
         self.bank.start()
         self.sniffer = self.buses[2]
         self.q = np.array(q0, dtype=float)
@@ -287,6 +290,169 @@ def test_start_refuses_an_arm_measured_outside_its_range():
         assert all(a.bank.frame_counts(n)["enable"] == 0 for n in NAMES)
     finally:
         a.close()
+
+
+def _no_enable_was_sent(arm: Arm) -> bool:
+    """Neither the sim motors nor the bus saw an ENABLE frame (the sniffer hears every frame on the channel)."""
+    counted = all(arm.bank.frame_counts(n)["enable"] == 0 for n in NAMES)
+    return counted and not any(bytes(m.data) == mit.ENABLE for m in arm.sniffed())
+
+
+def test_start_writes_the_configured_can_timeout_into_every_motor_before_enabling():
+    a = Arm(power_on_timeout_s=5.0, can_timeout_s=0.15)
+    try:
+        assert [a.bank.can_timeout_s(n) for n in NAMES] == [5.0] * 6  # what the motors' flash held
+        a.bridge.start()
+        assert [a.bank.can_timeout_s(n) for n in NAMES] == pytest.approx([0.15] * 6)
+        frames = a.sniffed()
+        enable_at = min(i for i, m in enumerate(frames) if bytes(m.data) == mit.ENABLE)
+        writes = [bytes(m.data) for m in frames[:enable_at] if m.arbitration_id == mit.REGISTER_ID]
+        # one write per motor (3000 units of 50 µs = 0.15 s), every one before the first enable, none saved
+        assert writes == [mit.register_write_request(i + 1, mit.RID_CAN_TIMEOUT, 3000) for i in range(6)]
+        assert not any(m.arbitration_id == mit.REGISTER_ID and m.data[2] == mit.OP_SAVE for m in frames)
+        assert a.bridge.mode == "holding" and _statuses(a) == [mit.STATUS_ENABLED] * 6
+    finally:
+        a.close()
+
+
+def test_a_motor_that_never_answers_the_register_write_is_named_and_nothing_is_enabled(arm):
+    arm.bank.set_registers_silent("elbow_flex")  # answers commands, ignores registers (a look-alike firmware)
+    with pytest.raises(
+        MotorError, match=r"'elbow_flex' \(can_id 0x3, reply id 0x13, protocol damiao\) did not"
+    ) as e:
+        arm.bridge.start()
+    msg = str(e.value)
+    assert "RID 9" in msg and "0.2 s" in msg and "within 0.25 s" in msg and "nothing was enabled" in msg, msg
+    assert "shoulder_pan" not in msg
+    assert arm.bank.frame_counts("elbow_flex")["register_write"] == 3  # retried like the start probe
+    assert _no_enable_was_sent(arm)
+    assert arm.bridge.mode == "idle"
+    with pytest.raises(MotorError, match="not started"):
+        arm.bridge.tick()
+
+
+def test_a_motor_that_keeps_another_timeout_is_named_and_nothing_is_enabled():
+    a = Arm(power_on_timeout_s=1.0, can_timeout_s=0.2)
+    try:
+        a.bank.set_registers_read_only("wrist_roll")  # echoes the value it kept: the write did not take
+        with pytest.raises(MotorError, match=r"'wrist_roll' \(can_id 0x5.*holds 20000 \(1 s\)") as e:
+            a.bridge.start()
+        assert "refused" in str(e.value) and "shoulder_pan" not in str(e.value)
+        assert _no_enable_was_sent(a) and a.bridge.mode == "idle"
+    finally:
+        a.close()
+
+
+def test_a_dead_bridge_leaves_the_motors_to_turn_their_torque_off_within_the_configured_timeout():
+    """The bridge process dies (kill -9, adapter unplugged): no release, no more ticks. The motors' own timeout,
+    written by the bridge, turns their torque off; with the 5 s of their flash they would have held on."""
+    a = Arm(power_on_timeout_s=5.0, can_timeout_s=0.1)
+    try:
+        a.bridge.start()
+        for _ in range(30):  # 1 s of healthy ticks at 30 Hz: the 0.1 s timeout never trips
+            a.bridge.set_target(Q0 + 0.2, stamp_s=a.t)
+            st = a.cycle()
+        assert st.mode == "tracking" and _statuses(a) == [mit.STATUS_ENABLED] * 6
+        pushed = a.q + 0.1  # the arm pushed off its hold point: an energised motor pushes back
+        assert np.all(np.abs(a.bank.torques(pushed, a.qd)) > 0.1)
+        last_command = a.t  # the last tick's commands arrived now (sim time stands still during a tick)
+        a.physics(0.08)  # the bridge is dead from here on: nothing but physics
+        assert _statuses(a) == [mit.STATUS_ENABLED] * 6  # not before the configured timeout
+        a.physics(0.03)
+        assert a.t - last_command < 0.1 + 0.02
+        assert _statuses(a) == [mit.STATUS_COMM_LOST] * 6
+        np.testing.assert_array_equal(a.bank.torques(pushed, a.qd), 0.0)  # torque off: limp
+    finally:
+        a.close()
+
+
+@pytest.mark.parametrize(
+    "value, match",
+    [
+        (math.nan, r"can_timeout_s=nan is invalid: expected a finite number > 0"),
+        (math.inf, r"can_timeout_s=inf is invalid: expected a finite number > 0"),
+        (-0.1, r"can_timeout_s=-0\.1 is invalid: expected a finite number > 0"),
+        (0, r"can_timeout_s=0 is invalid: the motors' own CAN timeout cannot be turned off"),
+        (0.0, r"can_timeout_s=0 is invalid: the motors' own CAN timeout cannot be turned off"),
+        (True, r"can_timeout_s=True is invalid"),
+        ("0.2", r"can_timeout_s='0\.2' is invalid"),
+        (214749.0, r"can_timeout_s=214749\.0 is invalid: expected 5e-05 s to 214748 s \(RID 9 counts 50 µs"),
+        (1e-5, r"can_timeout_s=1e-05 is invalid: expected 5e-05 s to 214748 s"),  # rounds to 0 units
+        (0.05, r"can_timeout_s=0\.05 is too short for control_hz=30\.0: expected at least 3 control periods"),
+    ],
+)
+def test_invalid_can_timeouts_are_refused_with_the_value_quoted(value, match):
+    with pytest.raises(SafetyError, match=match):
+        koch_bridge_config(can_timeout_s=value)
+
+
+def test_can_timeout_defaults_on_and_is_checked_against_the_control_rate(tmp_path):
+    cfg = koch_bridge_config()
+    assert cfg.safety.can_timeout_s == 0.2  # on by default, 6 periods at 30 Hz
+    assert koch_bridge_config(can_timeout_s=0.1).safety.can_timeout_s == 0.1  # exactly 3 periods: accepted
+    assert koch_bridge_config(can_timeout_s=214748.0).safety.can_timeout_s == 214748.0  # fits the uint32
+    # a faster bridge may use a shorter timeout; a slower one needs a longer one (the default is too short)
+    assert koch_bridge_config(control_hz=120, can_timeout_s=0.025).safety.can_timeout_s == 0.025
+    with pytest.raises(
+        SafetyError, match=r"can_timeout_s=0\.02 is too short for control_hz=120: .*\(0\.025 s\)"
+    ):
+        koch_bridge_config(control_hz=120, can_timeout_s=0.02)
+    with pytest.raises(SafetyError, match=r"can_timeout_s=0\.2 is too short for control_hz=10: .*\(0\.3 s\)"):
+        koch_bridge_config(control_hz=10)
+    assert koch_bridge_config(control_hz=10, can_timeout_s=0.3).control_hz == 10
+    toml = tmp_path / "arm.json"
+    toml.write_text(json.dumps({"safety": {"can_timeout_s": 0}}))
+    with pytest.raises(SafetyError, match=r"arm\.json.*can_timeout_s=0 is invalid"):
+        load_bridge_config(toml)
+    assert bridge_config_to_dict(koch_bridge_config(can_timeout_s=0.5))["safety"]["can_timeout_s"] == 0.5
+
+
+class CubeMarsFirmware:
+    """A CubeMars AK motor as far as the start sequence needs: every frame on its id gets a 6-byte state reply
+    (disabled or not, it reports position 0); it has no registers, so 0x7FF frames go unanswered."""
+
+    def __init__(self, bus: can.BusABC, can_id: int, master_id: int) -> None:
+        self.bus, self.can_id, self.master_id = bus, can_id, master_id
+        self.notifier = can.Notifier(bus, [self.on_message_received], timeout=0.05)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self.can_id:
+            data = mit.pack_cubemars_reply(mit.MotorReply(self.can_id, None, 0.0, 0.0, 0.0), LIM)
+            self.bus.send(can.Message(arbitration_id=self.master_id, data=data, is_extended_id=False))
+
+    def stop(self) -> None:
+        self.notifier.stop()
+
+
+def test_cubemars_motors_start_without_register_writes_and_the_gap_is_warned_once(caplog):
+    from nr3d_clients.arm_config import bridge_config_from_dict
+
+    ch = f"cubemars-{next(_channels)}"
+    buses = [can.Bus(interface="virtual", channel=ch, ignore_config=True) for _ in range(3)]
+    firmware = CubeMarsFirmware(buses[0], 1, 0x11)
+    motors = [{"name": "shoulder_pan", "can_id": 1, "master_id": 0x11, "protocol": "cubemars"}]
+    cfg = bridge_config_from_dict({"interface": "virtual", "channel": ch, "motors": motors})
+    bridge = Bridge(buses[1], cfg)
+    try:
+        with caplog.at_level(logging.WARNING, logger="nr3d.bridge"):
+            bridge.start()
+            bridge.close()
+            bridge.start()  # a second start does not repeat the warning
+        assert bridge.mode == "holding"
+        warned = [r.getMessage() for r in caplog.records if "no register access" in r.getMessage()]
+        assert (
+            len(warned) == 1 and "'shoulder_pan' (can_id 0x1, reply id 0x11, protocol cubemars)" in warned[0]
+        )
+        assert "NOT set by the bridge" in warned[0]
+        seen = []
+        while (m := buses[2].recv(timeout=0)) is not None:
+            seen.append(m)
+        assert seen and not any(m.arbitration_id == mit.REGISTER_ID for m in seen)
+    finally:
+        bridge.close()
+        firmware.stop()
+        for b in buses:
+            b.shutdown()
 
 
 def test_estop_zero_gains_then_disable_latched_until_reset(arm):

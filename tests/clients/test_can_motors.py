@@ -164,3 +164,62 @@ def test_invalid_sim_motor_config_is_refused():
         SimMotorConfig("x", 1, 0x11, torque_limit=-0.5)
     with pytest.raises(ConfigError, match="nan"):
         SimMotorConfig("x", 1, 0x11, can_timeout_s=float("nan"))
+
+
+def _register(rig: Rig, data: bytes) -> bytes | None:
+    rig.host.send(can.Message(arbitration_id=mit.REGISTER_ID, data=data, is_extended_id=False))
+    msg = rig.host.recv(timeout=0.2)
+    return None if msg is None else bytes(msg.data)
+
+
+def test_can_timeout_register_reads_and_writes_change_the_timeout_at_once(rig):
+    read_a = mit.register_read_request(1, mit.RID_CAN_TIMEOUT)
+    assert mit.parse_register_reply(_register(rig, read_a), 1, mit.OP_READ, 9) == 2000  # power-on 0.1 s
+    assert rig.bank.can_timeout_s("a") == pytest.approx(0.1)
+    rig.send(1, mit.ENABLE)
+    rig.command(1, p=1.0, kp=5.0)
+    # Written while enabled (Damiao allows it): the echo carries the new value, which acts at once.
+    echo = _register(rig, mit.register_write_request(1, mit.RID_CAN_TIMEOUT, 6000))  # 0.3 s
+    assert mit.parse_register_reply(echo, 1, mit.OP_WRITE, 9) == 6000
+    assert rig.bank.can_timeout_s("a") == pytest.approx(0.3) and rig.bank.can_timeout_s("b") == pytest.approx(
+        0.1
+    )
+    assert mit.parse_register_reply(_register(rig, read_a), 1, mit.OP_READ, 9) == 6000
+    rig.step(0.25)  # longer than the power-on 0.1 s, shorter than the written 0.3 s
+    assert rig.bank.status("a") == mit.STATUS_ENABLED
+    rig.step(0.1)
+    assert rig.bank.status("a") == mit.STATUS_COMM_LOST
+    # Shortened while enabled: trips on the next physics step once the new window has passed.
+    rig.send(1, mit.CLEAR_ERROR)
+    rig.send(1, mit.ENABLE)
+    rig.step(0.05)
+    _register(rig, mit.register_write_request(1, mit.RID_CAN_TIMEOUT, 200))  # 10 ms
+    rig.step(0.002)
+    assert rig.bank.status("a") == mit.STATUS_COMM_LOST
+    assert (
+        rig.bank.frame_counts("a")["register_write"] == 2 and rig.bank.frame_counts("a")["register_read"] == 2
+    )
+
+
+def test_other_registers_save_and_malformed_register_frames_get_no_reply(rig):
+    assert _register(rig, mit.register_read_request(1, 10)) is None  # RID 10 (control mode): not modelled
+    assert _register(rig, bytes([1, 0, mit.OP_SAVE, 0, 0, 0, 0, 0])) is None  # save to flash: not modelled
+    assert _register(rig, mit.register_write_request(1, 9, 5)[:6]) is None  # a short write is refused
+    assert (
+        rig.bank.can_timeout_s("a") == pytest.approx(0.1) and "6-byte register write" in rig.bank.errors[-1]
+    )
+    assert _register(rig, mit.register_write_request(7, 9, 5)) is None  # no motor 7
+    rig.bank.set_registers_silent("b")
+    assert _register(rig, mit.register_write_request(2, 9, 5)) is None
+    assert rig.bank.can_timeout_s("b") == pytest.approx(0.1)
+    rig.bank.set_registers_read_only("a")
+    echo = _register(rig, mit.register_write_request(1, 9, 5))
+    assert mit.parse_register_reply(echo, 1, mit.OP_WRITE, 9) == 2000  # the value it kept
+    assert rig.command(2).motor_id == 2  # still answers commands
+
+
+def test_a_written_zero_turns_the_sim_timeout_off(rig):
+    _register(rig, mit.register_write_request(1, mit.RID_CAN_TIMEOUT, 0))
+    rig.send(1, mit.ENABLE)
+    rig.step(1.0)
+    assert rig.bank.status("a") == mit.STATUS_ENABLED

@@ -197,3 +197,84 @@ def test_any_finite_command_encodes_to_its_clamped_value(p, v, kp, tau):
     ):
         assert (name in clamped) == (not lo <= x <= hi)
         assert abs(back_x - min(max(x, lo), hi)) <= (hi - lo) / (2**bits - 1) + 1e-9
+
+
+def test_register_frames_match_the_documented_bytes_and_round_trip():
+    # [id_lo, id_hi, op, rid, value u32 little-endian] on 0x7FF; 0.2 s of CAN timeout is 4000 = 0x0FA0 units
+    assert mit.register_write_request(0x3, mit.RID_CAN_TIMEOUT, 4000) == bytes.fromhex("03005509A00F0000")
+    assert mit.register_read_request(0x123, 9) == bytes.fromhex("2301330900000000")
+    assert (mit.OP_READ, mit.OP_WRITE, mit.RID_CAN_TIMEOUT, mit.CAN_TIMEOUT_UNIT_S) == (0x33, 0x55, 9, 50e-6)
+    assert mit.can_timeout_units(0.2) == 4000 and mit.can_timeout_seconds(4000) == pytest.approx(0.2)
+    assert mit.can_timeout_units(0.1000249) == 2000  # rounded to the nearest 50 µs
+    for value in (0, 1, 4000, 0xDEADBEEF, mit.UINT32_MAX):
+        frame = mit.pack_register_reply(0x3, mit.OP_WRITE, 9, value)
+        assert frame[:4] == mit.register_write_request(0x3, 9, value)[:4]
+        assert mit.is_register_reply(frame, 0x3, mit.OP_WRITE, 9)
+        assert mit.parse_register_reply(frame, 0x3, mit.OP_WRITE, 9) == value
+    with pytest.raises(ProtocolError, match="not a uint32"):
+        mit.register_write_request(1, 9, mit.UINT32_MAX + 1)
+    with pytest.raises(ProtocolError, match="not a uint32"):
+        mit.register_write_request(1, 9, -1)
+    with pytest.raises(ProtocolError, match="not a uint32"):
+        mit.register_write_request(1, 9, 0.5)  # type: ignore[arg-type]
+    for bad in (0.0, 1e-6, math.nan, math.inf, (mit.UINT32_MAX + 1) * 50e-6):
+        with pytest.raises(ProtocolError, match="CAN timeout"):
+            mit.can_timeout_units(bad)
+
+
+@pytest.mark.parametrize(
+    "frame, match",
+    [
+        (bytes.fromhex("03005509A00F00"), "expected 8 bytes, got 7"),  # truncated
+        (bytes.fromhex("03005509A00F000000"), "expected 8 bytes, got 9"),
+        (bytes.fromhex("04005509A00F0000"), "motor id 0x4, expected 0x3"),  # another motor's reply
+        (bytes.fromhex("03015509A00F0000"), "motor id 0x103, expected 0x3"),  # id_hi differs
+        (bytes.fromhex("03003309A00F0000"), "op 0x33, expected 0x55"),  # a read reply, not the write's echo
+        (bytes.fromhex("0300550AA00F0000"), "register 0xa, expected 0x9"),  # RID 10, the control mode
+    ],
+)
+def test_malformed_or_foreign_register_replies_are_refused(frame, match):
+    with pytest.raises(ProtocolError, match=match):
+        mit.parse_register_reply(frame, 0x3, mit.OP_WRITE, mit.RID_CAN_TIMEOUT)
+
+
+def test_a_state_reply_is_never_taken_for_a_register_reply():
+    # Motor 3 disabled: status 0 | id 3 = 0x03, the same first byte as a register reply's id_lo.
+    state = mit.pack_damiao_reply(mit.MotorReply(3, mit.STATUS_DISABLED, 0.0, 0.0, 0.0, 30.0, 30.0), LIM)
+    assert state[0] == 0x03 and len(state) == 8
+    assert not mit.is_register_reply(state, 0x3, mit.OP_WRITE, mit.RID_CAN_TIMEOUT)
+    assert not mit.is_register_reply(state, 0x3, mit.OP_READ, mit.RID_CAN_TIMEOUT)
+
+
+def test_motor_bus_register_writes_wait_for_each_motors_own_echo():
+    host = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)
+    motor_side = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)
+    try:
+        # Two Damiao motors sharing master id 0 (their register replies are told apart by id_lo), one CubeMars.
+        mb = MotorBus(
+            host,
+            [MotorSpec("a", 1, 0x00), MotorSpec("b", 2, 0x00), MotorSpec("c", 3, 0x23, protocol="cubemars")],
+        )
+        assert get_protocol("damiao").has_registers and not get_protocol("cubemars").has_registers
+        state_b = mit.pack_damiao_reply(mit.MotorReply(2, 1, 0.0, 0.0, 0.0), LIM)
+        for arb, data in [
+            (0x00, state_b),  # a late state reply on the same master id: not an echo
+            (0x00, mit.pack_register_reply(2, mit.OP_WRITE, 9, 4000)),  # b's echo first
+            (0x00, mit.pack_register_reply(1, mit.OP_WRITE, 9, 0)[:6]),  # a's, truncated: counted, not used
+            (0x00, mit.pack_register_reply(1, mit.OP_WRITE, 9, 1234)),  # a now holds another value
+        ]:
+            motor_side.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        got = mb.write_registers(mit.RID_CAN_TIMEOUT, {"a": 4000, "b": 4000}, 1.0)
+        assert got == {"a": 1234, "b": 4000}
+        assert mb.bad_replies == 1 and "expected 8 bytes, got 6" in mb.last_bad_reply
+        sent = [motor_side.recv(timeout=1) for _ in range(2)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in sent] == [
+            (0x7FF, mit.register_write_request(1, 9, 4000)),
+            (0x7FF, mit.register_write_request(2, 9, 4000)),
+        ]
+        assert mb.read_registers(mit.RID_CAN_TIMEOUT, ["a"], 0.05) == {}  # nobody answers: absent, no raise
+        with pytest.raises(ConfigError, match=r"'c' \(protocol cubemars\) has no register access"):
+            mb.write_registers(mit.RID_CAN_TIMEOUT, {"c": 4000}, 0.05)
+    finally:
+        host.shutdown()
+        motor_side.shutdown()

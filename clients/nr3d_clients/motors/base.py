@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import can
@@ -88,6 +88,9 @@ class MotorProtocol(ABC):
 
     name: str = ""
     has_status = False  # whether replies carry an enabled/disabled/fault status
+    # whether the motor has Damiao-style registers on 0x7FF (read/write, answered on the master id): the bridge
+    # sets the motor's own CAN timeout (RID 9) through them; without them it cannot
+    has_registers = False
 
     def command(self, spec: MotorSpec, cmd: mit.MitCommand) -> tuple[bytes, tuple[str, ...]]:
         return mit.pack_command(cmd, spec.limits)
@@ -115,6 +118,7 @@ class DamiaoProtocol(MotorProtocol):
 
     name = "damiao"
     has_status = True
+    has_registers = True
 
     def clear_error(self, spec: MotorSpec) -> bytes | None:
         return mit.CLEAR_ERROR
@@ -204,6 +208,68 @@ class MotorBus:
             return False
         self.send(name, data)
         return True
+
+    def write_registers(self, rid: int, values: Mapping[str, int], timeout_s: float) -> dict[str, int]:
+        """Write ``values[name]`` (uint32) into register ``rid`` of each named motor (one frame each on 0x7FF),
+        then wait up to ``timeout_s`` (wall time) for the echoes; returns the value each motor that answered now
+        holds. Only motors whose protocol has registers may be named."""
+        frames = {n: mit.register_write_request(self.motors[n].can_id, rid, v) for n, v in values.items()}
+        return self._register_exchange(mit.OP_WRITE, rid, frames, timeout_s)
+
+    def read_registers(self, rid: int, names: Iterable[str], timeout_s: float) -> dict[str, int]:
+        """Read register ``rid`` of each named motor; returns the value of each motor that answered in time."""
+        frames = {n: mit.register_read_request(self.motors[n].can_id, rid) for n in names}
+        return self._register_exchange(mit.OP_READ, rid, frames, timeout_s)
+
+    def _register_exchange(
+        self, op: int, rid: int, frames: Mapping[str, bytes], timeout_s: float
+    ) -> dict[str, int]:
+        for n, data in frames.items():
+            spec = self.motors[n]
+            if not get_protocol(spec.protocol).has_registers:
+                raise ConfigError(f"motor {n!r} (protocol {spec.protocol}) has no register access")
+            try:
+                self.bus.send(can.Message(arbitration_id=mit.REGISTER_ID, data=data, is_extended_id=False))
+            except can.CanError as e:
+                raise MotorError(
+                    f"CAN send of a register request to motor {n!r} (id {spec.can_id:#x}) failed: {e}"
+                ) from e
+        # A reply is told from a state reply on the same master id by its four header bytes (id_lo, id_hi, op,
+        # rid); frames that are not an awaited reply (late state replies, other traffic) are dropped.
+        waiting = set(frames)
+        out: dict[str, int] = {}
+        deadline = time.monotonic() + timeout_s
+        while waiting:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                msg = self.bus.recv(timeout=remaining)
+            except can.CanError as e:
+                raise MotorError(f"CAN receive failed: {e}") from e
+            if msg is None:
+                break
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            name = next(
+                (
+                    n
+                    for n in waiting
+                    if msg.arbitration_id == self.motors[n].master_id
+                    and mit.is_register_reply(msg.data, self.motors[n].can_id, op, rid)
+                ),
+                None,
+            )
+            if name is None:
+                continue
+            try:
+                out[name] = mit.parse_register_reply(msg.data, self.motors[name].can_id, op, rid)
+            except ProtocolError as e:  # the right header but a malformed frame: counted, still waited for
+                self.bad_replies += 1
+                self.last_bad_reply = f"id {msg.arbitration_id:#x}: {e}"
+                continue
+            waiting.discard(name)
+        return out
 
     def _match(self, msg: can.Message) -> tuple[MotorSpec, mit.MotorReply] | None:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:

@@ -5,6 +5,8 @@ Byte layouts are those of /work/shared/reference/can-motors.md (classic CAN, sta
     command  (8 bytes, on the motor's id):  p 16 | v 12 | kp 12 | kd 12 | tau_ff 12
     Damiao reply (8 bytes, on the master id): status 4 | id 4 | p 16 | v 12 | tau 12 | T_mos u8 | T_rotor u8
     CubeMars reply (6 bytes):                 id 8 | p 16 | v 12 | tau 12
+    Damiao register request (8 bytes, on 0x7FF) and its reply (on the master id):
+                                              id_lo | id_hi | op | rid | value u32 little-endian
 
 A float x in [lo, hi] maps to ``floor((x - lo) * (2**bits - 1) / (hi - lo))`` and back with the inverse affine
 map. Out-of-range values are clamped to [lo, hi] and the field is reported, never wrapped: wrapping p = 12.6 in
@@ -32,8 +34,20 @@ CLEAR_ERROR = b"\xff" * 7 + b"\xfb"  # Damiao: clear a latched fault (back to di
 SPECIAL_FRAMES = {ENABLE: "enable", DISABLE: "disable", SET_ZERO: "set_zero", CLEAR_ERROR: "clear_error"}
 
 # Damiao register access (id 0x7FF): [id_lo, id_hi, op, rid, value...]; op 0xCC asks for a state reply.
+# A read or write is answered on the motor's master id with the request's four header bytes and the value the
+# register holds (after a write: the value now in effect). Writes act at once and last until power-off; only
+# OP_SAVE (never sent by the bridge) copies the registers to flash.
 REGISTER_ID = 0x7FF
 OP_REFRESH = 0xCC
+OP_READ = 0x33
+OP_WRITE = 0x55
+OP_SAVE = 0xAA
+REGISTER_OPS = {OP_READ: "read", OP_WRITE: "write"}
+UINT32_MAX = 0xFFFFFFFF
+# RID 9, the CAN timeout: an enabled motor that receives no command for this long turns its torque off and
+# reports STATUS_COMM_LOST. Counted in units of 50 µs (uint32); 0 disables it.
+RID_CAN_TIMEOUT = 9
+CAN_TIMEOUT_UNIT_S = 50e-6
 
 # Damiao status nibble (reply byte 0, high 4 bits).
 STATUS_DISABLED = 0x0
@@ -233,6 +247,77 @@ def unpack_cubemars_reply(data: bytes | bytearray, limits: MitLimits) -> MotorRe
 def refresh_request(can_id: int) -> bytes:
     """Damiao register frame (sent on 0x7FF) asking motor ``can_id`` for a state reply."""
     return bytes([can_id & 0xFF, (can_id >> 8) & 0xFF, OP_REFRESH, 0x00])
+
+
+def _check_register_address(can_id: int, rid: int) -> None:
+    for name, v, hi in (("can_id", can_id, 0x7FF), ("rid", rid, 0xFF)):
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= hi:
+            raise ProtocolError(f"register access: {name}={v!r} is out of range (0..{hi:#x})")
+
+
+def register_read_request(can_id: int, rid: int) -> bytes:
+    """Damiao register frame (sent on 0x7FF) asking motor ``can_id`` for register ``rid``; the value is 0."""
+    _check_register_address(can_id, rid)
+    return bytes([can_id & 0xFF, can_id >> 8, OP_READ, rid, 0, 0, 0, 0])
+
+
+def register_write_request(can_id: int, rid: int, value: int) -> bytes:
+    """Damiao register frame (sent on 0x7FF) writing the uint32 ``value`` into motor ``can_id``'s ``rid``.
+
+    The write takes effect at once and is lost at power-off (nothing is saved to flash)."""
+    _check_register_address(can_id, rid)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= UINT32_MAX:
+        raise ProtocolError(f"register {rid} write: value={value!r} is not a uint32 (0..{UINT32_MAX})")
+    return bytes([can_id & 0xFF, can_id >> 8, OP_WRITE, rid]) + value.to_bytes(4, "little")
+
+
+def is_register_reply(data: bytes | bytearray, can_id: int, op: int, rid: int) -> bool:
+    """Whether a frame on the master id answers the register request (can_id, op, rid): all four header
+    bytes match. A state reply on the same id is told apart this way, not by its length (both are 8 bytes)."""
+    d = bytes(data)
+    return len(d) >= 4 and d[:4] == bytes([can_id & 0xFF, (can_id >> 8) & 0xFF, op, rid])
+
+
+def parse_register_reply(data: bytes | bytearray, can_id: int, op: int, rid: int) -> int:
+    """The uint32 value in motor ``can_id``'s reply to register request (op, rid).
+
+    ProtocolError when the frame is not that reply: not 8 bytes, or another motor's id, op or register."""
+    d = _check_len(data, 8, f"register {rid} {REGISTER_OPS.get(op, hex(op))} reply")
+    got_id = d[0] | (d[1] << 8)
+    for what, got, want in (("motor id", got_id, can_id), ("op", d[2], op), ("register", d[3], rid)):
+        if got != want:
+            raise ProtocolError(
+                f"register reply {d.hex()}: {what} {got:#x}, expected {want:#x} (not the reply to this request)"
+            )
+    return int.from_bytes(d[4:8], "little")
+
+
+def pack_register_reply(can_id: int, op: int, rid: int, value: int) -> bytes:
+    """The motor's side of a register reply (used by the simulated firmware)."""
+    _check_register_address(can_id, rid)
+    if not 0 <= op <= 0xFF or not 0 <= value <= UINT32_MAX:
+        raise ProtocolError(f"register reply: op={op!r} or value={value!r} out of range")
+    return bytes([can_id & 0xFF, can_id >> 8, op, rid]) + value.to_bytes(4, "little")
+
+
+def can_timeout_units(seconds: float) -> int:
+    """A CAN timeout in seconds as RID 9's count of 50 µs units, rounded to the nearest unit.
+
+    ProtocolError when it is not finite, or outside 1..UINT32_MAX units (0, off, is never produced here)."""
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
+        raise ProtocolError(f"CAN timeout {seconds!r} s is not a finite number of seconds")
+    units = round(seconds / CAN_TIMEOUT_UNIT_S)
+    if not 1 <= units <= UINT32_MAX:
+        raise ProtocolError(
+            f"CAN timeout {seconds!r} s is {units} units of 50 µs: expected 1..{UINT32_MAX}"
+            f" ({CAN_TIMEOUT_UNIT_S:g} s .. {UINT32_MAX * CAN_TIMEOUT_UNIT_S:g} s)"
+        )
+    return units
+
+
+def can_timeout_seconds(units: int) -> float:
+    """RID 9's count of 50 µs units in seconds (0: the motor's timeout is off)."""
+    return units * CAN_TIMEOUT_UNIT_S
 
 
 def special_kind(data: bytes | bytearray) -> str | None:

@@ -8,8 +8,13 @@ substep to get the MIT-law torque and reports the resulting state with :meth:`up
 Modelled firmware behaviour (can-motors.md):
 - enable (FF..FC), disable (FD), set-zero (FE: the present position becomes 0), clear-error (FB);
 - the last command is kept while disabled and applied on enable (the "kick" hazard is real here too);
-- CAN timeout: enabled and no frame within ``can_timeout_s`` of *sim* time -> status D, torque off, latched;
-- torque clamped to min(T_MAX, torque_limit); faults (inject_fault) and silence (set_silent) as test hooks.
+- CAN timeout: enabled and no frame within the timeout of *sim* time -> status D, torque off, latched. The
+  timeout is register RID 9 (50 µs units): ``SimMotorConfig.can_timeout_s`` is its power-on value, and a
+  register write (0x55, RID 9) on 0x7FF changes it at once, enabled or not; a read (0x33) reports it. Both
+  are answered on the master id with [id_lo, id_hi, op, 9, value u32 LE]. Other registers and save-to-flash
+  (0xAA) are not modelled: ignored without a reply. Register frames do not count as commands for the timeout;
+- torque clamped to min(T_MAX, torque_limit); faults (inject_fault), silence (set_silent) and register
+  firmware that ignores or refuses writes (set_registers_silent, set_registers_read_only) as test hooks.
 Only python-can and numpy: no MuJoCo import, so the bank also runs against a real CAN adapter.
 """
 
@@ -29,7 +34,8 @@ from nr3d_serve.errors import ConfigError
 
 @dataclass(frozen=True)
 class SimMotorConfig:
-    """One simulated motor: ids, MIT ranges, the physical torque limit (N·m) and CAN timeout (s; 0 = off)."""
+    """One simulated motor: ids, MIT ranges, the physical torque limit (N·m) and the power-on CAN timeout
+    (s, RID 9 in flash; 0 = off) until a register write changes it."""
 
     name: str
     can_id: int
@@ -53,6 +59,11 @@ class SimMotorConfig:
             raise ConfigError(
                 f"sim motor {self.name!r}: can_timeout_s={self.can_timeout_s!r} must be >= 0 (0 = off)"
             )
+        if round(self.can_timeout_s / mit.CAN_TIMEOUT_UNIT_S) > mit.UINT32_MAX:
+            raise ConfigError(
+                f"sim motor {self.name!r}: can_timeout_s={self.can_timeout_s!r} does not fit RID 9's uint32 of"
+                " 50 µs units"
+            )
         if not (0 < self.can_id < 0x7FF and 0 <= self.master_id <= 0x7FF and self.master_id != self.can_id):
             raise ConfigError(
                 f"sim motor {self.name!r}: bad ids can_id={self.can_id!r} master_id={self.master_id!r}"
@@ -74,7 +85,21 @@ class _Motor:
     qd: float = 0.0
     tau: float = 0.0
     silent: bool = False
-    frames: dict[str, int] = field(default_factory=lambda: {"command": 0, "enable": 0, "disable": 0})
+    registers_silent: bool = False  # firmware that ignores register access on 0x7FF (test hook)
+    registers_read_only: bool = False  # firmware that answers writes but keeps its value (test hook)
+    timeout_units: int = 0  # RID 9, the CAN timeout in 50 µs units (0 = off); set from the config at power-on
+    frames: dict[str, int] = field(
+        default_factory=lambda: {
+            "command": 0,
+            "enable": 0,
+            "disable": 0,
+            "register_write": 0,
+            "register_read": 0,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        self.timeout_units = round(self.cfg.can_timeout_s / mit.CAN_TIMEOUT_UNIT_S)
 
 
 class SimMotorBank:
@@ -162,12 +187,33 @@ class SimMotorBank:
         return self._reply(m)
 
     def _on_register(self, data: bytes) -> can.Message | None:
-        if len(data) < 3 or data[2] != mit.OP_REFRESH:
-            return None  # register reads/writes are not modelled
+        if len(data) < 3:
+            return None
         m = self._by_id.get(data[0] | (data[1] << 8))
         if m is None or m.silent:
             return None
-        return self._reply(m)
+        op = data[2]
+        if op == mit.OP_REFRESH:
+            return self._reply(m)
+        if op not in (mit.OP_READ, mit.OP_WRITE) or len(data) < 4 or data[3] != mit.RID_CAN_TIMEOUT:
+            return None  # other registers and save-to-flash are not modelled
+        if op == mit.OP_WRITE:
+            if len(data) != 8:
+                self.errors.append(
+                    f"motor {m.cfg.name!r}: ignored {len(data)}-byte register write {data.hex()}"
+                )
+                return None
+            m.frames["register_write"] += 1
+            if m.registers_silent:
+                return None
+            if not m.registers_read_only:
+                m.timeout_units = int.from_bytes(data[4:8], "little")  # at once, enabled or not
+        else:
+            m.frames["register_read"] += 1
+            if m.registers_silent:
+                return None
+        value = mit.pack_register_reply(m.cfg.can_id, op, mit.RID_CAN_TIMEOUT, m.timeout_units)
+        return can.Message(arbitration_id=m.cfg.master_id, data=value, is_extended_id=False)
 
     def _reply(self, m: _Motor) -> can.Message:
         r = mit.MotorReply(
@@ -195,7 +241,7 @@ class SimMotorBank:
         now = self.clock()
         with self._lock:
             for i, m in enumerate(self._motors):
-                to = m.cfg.can_timeout_s
+                to = mit.can_timeout_seconds(m.timeout_units)
                 if m.status == mit.STATUS_ENABLED and to > 0 and now - m.last_rx_s > to:
                     m.status = mit.STATUS_COMM_LOST
                 if m.status != mit.STATUS_ENABLED:
@@ -228,6 +274,22 @@ class SimMotorBank:
         """Make a motor ignore the bus entirely (unplugged, wrong id, or a look-alike protocol)."""
         with self._lock:
             self._motor(name).silent = silent
+
+    def set_registers_silent(self, name: str, silent: bool = True) -> None:
+        """Make a motor ignore register reads and writes (firmware without register access, a look-alike) while
+        it still answers commands."""
+        with self._lock:
+            self._motor(name).registers_silent = silent
+
+    def set_registers_read_only(self, name: str, read_only: bool = True) -> None:
+        """Make a motor answer register writes with its unchanged value (a write the firmware refuses)."""
+        with self._lock:
+            self._motor(name).registers_read_only = read_only
+
+    def can_timeout_s(self, name: str) -> float:
+        """The motor's CAN timeout now in effect (RID 9, s; 0 = off)."""
+        with self._lock:
+            return mit.can_timeout_seconds(self._motor(name).timeout_units)
 
     def status(self, name: str) -> int:
         with self._lock:
