@@ -45,6 +45,7 @@ from .onnx_verify import (
     check_model,
     make_session,
     parity,
+    parity_scale,
 )
 from .quantize import INT8_OPS
 
@@ -222,6 +223,16 @@ def _check_io(model: onnx.ModelProto, spec: PolicySpec, h: int, w: int) -> None:
             f"exported graph has inputs {names} -> {[o.name for o in model.graph.output]};"
             f" the contract wants {want} -> ['actions']"
         )
+
+
+def _bound_text(r: ParityReport) -> str:
+    """``1e-04`` or ``1e-04 x max(1, scale) per dim (up to 0.0123; max scaled error 1.5e-06)``."""
+    if r.max_tol_scale <= 1.0:
+        return f"{r.tol:g}"
+    return (
+        f"{r.tol:g} x max(1, the dimension's scale), up to {r.tol * r.max_tol_scale:.3g};"
+        f" max error / scale {r.max_scaled_error:.3g}"
+    )
 
 
 # --- torch reference for parity -------------------------------------------------------------------------------------
@@ -405,8 +416,11 @@ def export_policy(
             sources.append(
                 (f"dataset:{opts.data}", dataset_feeds(opts.data, spec, opts.data_samples, opts.seed))
             )
+        tol_scale = parity_scale(policy.action_scale.detach().cpu().tolist(), spec.action_kinds)
         for source, batches in sources:
-            r = parity(sess, prob_sess, ref, batches, spec.action_kinds, source, opts.tol)
+            r = parity(
+                sess, prob_sess, ref, batches, spec.action_kinds, source, opts.tol, tol_scale=tol_scale
+            )
             reports.append(r)
             sampler = (
                 f"; sampler sensitivity {r.sampler_sensitivity:.3g}, {r.violations} entries beyond bound"
@@ -417,18 +431,19 @@ def export_policy(
             log(
                 f"parity ({r.source}, {r.n_samples} samples): max abs action error {r.max_abs_error:.3g}"
                 f" (mean {r.mean_abs_error:.3g}; binary dims compared as probabilities, {r.binary_mismatches}"
-                f" unexcused flips; bound {r.tol:g}{sampler}) -> {'ok' if r.ok else 'FAILED'}"
+                f" unexcused flips; bound {_bound_text(r)}{sampler}) -> {'ok' if r.ok else 'FAILED'}"
             )
         bad = [r for r in reports if not r.ok]
         if bad:
             raise ExportError(
                 f"parity check failed for {out_path.name}: "
                 + "; ".join(
-                    f"{r.source}: max abs error {r.max_abs_error:.3g} (bound {r.tol:g}),"
+                    f"{r.source}: max abs error {r.max_abs_error:.3g} (bound {_bound_text(r)}),"
                     f" {r.violations} entries beyond the bound, {r.binary_mismatches} binary mismatches"
                     for r in bad
                 )
-                + " (nothing written)"
+                + " (nothing written). The bound is in robot units (--tol, scaled per action dimension by"
+                " its normalisation scale where that exceeds 1); a larger --tol accepts a bigger difference"
             )
     info = {
         "config": full_config,
@@ -585,7 +600,8 @@ def _parser() -> argparse.ArgumentParser:
         "--tol",
         type=float,
         default=PARITY_TOL,
-        help=f"max abs action error allowed (default {PARITY_TOL}); diffusion entries also get"
+        help=f"max abs action error allowed, robot units (default {PARITY_TOL}), times the action"
+        " dimension's normalisation scale where that exceeds 1 (degrees, ticks); diffusion entries also get"
         " 4x the sampler's measured rounding sensitivity (docs/export.md)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random parity inputs and diffusion noise")

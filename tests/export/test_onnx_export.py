@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import errno
 import functools
@@ -169,6 +170,45 @@ def test_diffusion_parity_allows_the_sampler_its_rounding_but_no_more() -> None:
     with torch.no_grad():
         last.mul_(1.001)
     assert not check(nudged).ok
+
+
+def test_parity_bound_follows_each_action_dimensions_scale() -> None:
+    """Actions in large units (encoder ticks, std ~4000): fp32 rounding in the normalised head output is
+    multiplied by the std on the way to robot units, so a faithful export differs from torch by more than 1e-4
+    ticks. The bound scales with each dimension's normalisation scale (above 1), so it passes; the same
+    graph against weights one part in a thousand off still fails."""
+    from nr3d_export.onnx_export import _random_batches, _torch_reference
+    from nr3d_export.onnx_verify import make_session, parity, parity_scale
+
+    cfg = small_config("act", action_kinds=("continuous",) * 6)
+    mean, std = torch.full((6,), 2048.0), torch.linspace(1000.0, 4000.0, 6)
+    ticks = {"mean": mean, "std": std, "min": mean - 2 * std, "max": mean + 2 * std}
+    torch.manual_seed(0)
+    policy = build_policy(cfg.policy, {"state": stats(6)["state"], "action": ticks}).eval()
+    spec = policy.spec()
+    scale = parity_scale(policy.action_scale.tolist(), spec.action_kinds)
+    np.testing.assert_allclose(scale, std.numpy())
+    sess = make_session(build_graph(policy))
+
+    def check(torch_policy):
+        ref = _torch_reference(torch_policy, spec)
+        batches = _random_batches(spec, 6, 3)
+        return parity(sess, None, ref, batches, spec.action_kinds, "random", tol_scale=scale)
+
+    faithful = check(policy)
+    assert faithful.ok, faithful
+    assert faithful.max_abs_error > 1e-4, faithful  # a fixed 1e-4 in ticks would refuse this correct graph
+    assert faithful.max_scaled_error <= 1e-4 and faithful.max_tol_scale == pytest.approx(4000.0)
+    nudged = copy.deepcopy(policy)
+    with torch.no_grad():
+        nudged.head.action_out.weight.mul_(1.001)  # the layer that makes the normalised actions
+    wrong = check(nudged)
+    assert not wrong.ok and wrong.violations > 0, wrong
+    # dims whose scale is below 1 (radians) keep the plain bound; binary and quaternion dims are never scaled
+    kinds = ("continuous", "continuous", "binary", "quaternion", "quaternion", "quaternion", "quaternion")
+    np.testing.assert_array_equal(
+        parity_scale([0.3, 30.0, 0.5, 9.0, 9.0, 9.0, 9.0], kinds), [1, 30, 1, 1, 1, 1, 1]
+    )
 
 
 def test_metadata_round_trip(tmp_path: Path) -> None:
