@@ -534,10 +534,36 @@ def export_checkpoint(
         raise ConfigError(f"output path {str(out)!r} is the checkpoint itself")
     _check_not_onnx(ckpt_path)
     loaded = load_checkpoint(ckpt_path)
-    extra = {"checkpoint": ckpt_path.name, "checkpoint_step": int(loaded.step)}
+    extra: dict[str, Any] = {"checkpoint": ckpt_path.name, "checkpoint_step": int(loaded.step)}
+    defaults = fov_default_intrinsics(loaded.extra.get("recipe"), loaded.policy.spec())
+    if defaults is not None:
+        extra["default_intrinsics"] = defaults
     return export_policy(
         loaded.policy, out, config=config_to_dict(loaded.config), options=options, extra=extra, log=log
     )
+
+
+def fov_default_intrinsics(recipe: Any, spec: PolicySpec) -> dict[str, list[list[float]]] | None:
+    """camera -> the 3x3 (at the input size) a policy trained with ``--fov`` saw, from the checkpoint's recipe.
+
+    The service falls back to ``spec.extra["default_intrinsics"]`` for a client that sends no intrinsics. Without
+    it, it would build a square-pixel pinhole at the input size from ``fov_deg``, while nr3d-train built the
+    pinhole at each camera's stored size and scaled x and y separately to the input size: a 480x640 camera
+    trained at 224x224 has fx = 0.75 fy, not fx = fy. None for intrinsics from the dataset (clients send their
+    own), for checkpoints that record none (older trainers) and for policies that ignore intrinsics."""
+    if not spec.intrinsics_required or not isinstance(recipe, dict):
+        return None
+    if recipe.get("intrinsics_source") != "fov" or not isinstance(recipe.get("intrinsics"), dict):
+        return None
+    out: dict[str, list[list[float]]] = {}
+    for c in spec.camera_names:
+        k = np.asarray(recipe["intrinsics"].get(c, ()), dtype=np.float64)
+        if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+            raise ExportError(
+                f"the checkpoint's recipe has no valid 3x3 training intrinsics for camera {c!r} (got {k.tolist()})"
+            )
+        out[c] = k.tolist()
+    return out
 
 
 def export_tiny_for_tests(

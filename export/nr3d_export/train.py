@@ -554,6 +554,9 @@ def train(
                 "train_episodes": train_eps,
                 "val_episodes": val_eps,
                 "intrinsics_source": source,
+                # camera -> the 3x3 the policy trained with, at its input size (before augmentation crops):
+                # the exporter makes it the service's default for clients that send none
+                "intrinsics": {c: train_data.intrinsics[i].tolist() for i, c in enumerate(pcfg.cameras)},
                 "world_size": world,
                 "augment": augment,
                 "depth_pretrain_loss": [depth_losses[0], depth_losses[-1]] if depth_losses else None,

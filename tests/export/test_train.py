@@ -413,3 +413,39 @@ def test_torchrun_environment_runs_distributed_data_parallel(dataset, tmp_path):
     assert "1 processes" in proc.stderr
     ck = load_checkpoint(out)
     assert ck.step == 3 and ck.extra["recipe"]["world_size"] == 1
+
+
+def test_a_fov_policy_gives_clients_without_intrinsics_the_pinhole_it_trained_with(tmp_path):
+    """Trained with --fov on 48x64 frames at a 32x32 input, the policy saw fx = 0.75 fy (the pinhole is built at
+    the stored size, then x and y scale separately). A client that sends no intrinsics must get that matrix, not
+    a square-pixel pinhole built at the input size; the answer equals the one for the client's own K."""
+    from nr3d_export.onnx_export import ExportOptions, export_checkpoint
+
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
+
+    root = write_synthetic_dataset(
+        tmp_path / "ds", episodes=2, frames=10, image_size=(48, 64), fov_deg=None, cameras=("front",)
+    )
+    ckpt = tmp_path / "x.pt"
+    argv = [str(root), "--out", str(ckpt), "--steps", "2", "--batch-size", "2", "--quiet", "--fov", "60"]
+    assert main([*argv, *SET_ARGS]) == 0
+    res = export_checkpoint(ckpt, options=ExportOptions(random_samples=1), log=lambda *a: None)
+    k_trained = scale_intrinsics(intrinsics_from_fov(48, 64, 60.0), 32 / 64, 32 / 48)
+    policy = OnnxPolicy(res.onnx_path, threads=1)
+    try:
+        default = np.asarray(policy.spec.extra["default_intrinsics"]["front"])
+        np.testing.assert_allclose(default, k_trained, rtol=1e-6)
+        assert default[0, 0] == pytest.approx(0.75 * default[1, 1])
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)  # as the camera sends it
+        state = np.zeros(policy.spec.state_dim, np.float32)
+        bare_obs = Observation({"front": image}, state)
+        sent = {"front": intrinsics_from_fov(48, 64, 60.0)}  # the client's own K, at the size it sends
+        told_obs = Observation({"front": image}, state, sent)
+        # the matrix the graph is fed (at the input size): the trained one either way
+        np.testing.assert_allclose(policy.prepare(bare_obs)[1][0], k_trained, rtol=1e-6)
+        np.testing.assert_allclose(policy.prepare(told_obs)[1][0], k_trained, rtol=1e-6)
+        np.testing.assert_allclose(policy.infer(bare_obs).actions, policy.infer(told_obs).actions, atol=1e-6)
+    finally:
+        policy.close()
