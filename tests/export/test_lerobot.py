@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -228,11 +229,12 @@ def test_episodes_on_the_same_video_frames_are_refused_not_left_undecoded(tmp_pa
     """Episode 1's from_timestamp pointing at episode 0's frames used to leave episode 0's rows as uninitialised
     memory: random pixels that trained silently."""
     root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=8, image_size=(32, 32))
-    _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": 0.0})
+    key = "videos/observation.images.front"
+    _edit_episode_meta(root, 1, **{f"{key}/from_timestamp": 0.0, f"{key}/to_timestamp": 8 / 30})
     ds = LeRobotDataset(root)
     with pytest.raises(DatasetError, match=r"episode 1: .*frames \[0, 8\) .*which episode 0 already uses"):
         ds.images("front")
-    _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": -0.5})
+    _edit_episode_meta(root, 1, **{f"{key}/from_timestamp": -0.5, f"{key}/to_timestamp": -0.5 + 8 / 30})
     with pytest.raises(DatasetError, match="before the file's first frame"):
         LeRobotDataset(root).images("front")
     _edit_episode_meta(root, 1, **{"videos/observation.images.front/from_timestamp": None})
@@ -268,4 +270,184 @@ def test_a_dataset_without_episodes_is_refused_on_open(tmp_path):
     for p in (root / "data/chunk-000/file-000.parquet", root / "meta/episodes/chunk-000/file-000.parquet"):
         pq.write_table(pq.read_table(p).slice(0, 0), p)
     with pytest.raises(DatasetError, match="holds no episodes"):
+        LeRobotDataset(root)
+
+
+def _edit_info(root, edit) -> None:
+    p = root / "meta/info.json"
+    info = json.loads(p.read_text())
+    edit(info)
+    p.write_text(json.dumps(info))
+
+
+def test_an_episode_whose_video_is_a_frame_short_is_named_not_the_next_one(tmp_path):
+    """Episode 1's video segment lacks its last frame (as LeRobot's metadata records it: to_timestamp, and the
+    next episode's from_timestamp, one frame earlier). The error used to blame episode 2 for overlapping."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=8, image_size=(32, 32))
+    fps, drop = 30.0, 15  # the last frame of episode 1 (rows 8..15) in the front camera's file
+    video = root / "videos/observation.images.front/chunk-000/file-000.mp4"
+    cap, frames = cv2.VideoCapture(str(video)), []
+    while (frame := cap.read())[0]:
+        frames.append(frame[1])
+    cap.release()
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (32, 32))
+    for i, f in enumerate(frames):
+        if i != drop:
+            out.write(f)
+    out.release()
+    key = "videos/observation.images.front"
+    _edit_episode_meta(root, 1, **{f"{key}/to_timestamp": 15 / fps})
+    _edit_episode_meta(root, 2, **{f"{key}/from_timestamp": 15 / fps, f"{key}/to_timestamp": 23 / fps})
+    ds = LeRobotDataset(root)
+    with pytest.raises(DatasetError) as e:
+        ds.images("front")
+    msg = str(e.value)
+    assert msg.startswith("episode 1, camera 'front': its segment of '") and "file-000.mp4' runs from" in msg
+    assert "from_timestamp 0.2667 to to_timestamp 0.5000, 0.2333 s = 7.00 frames at fps 30" in msg
+    assert "length is 8 frames; expected to_timestamp - from_timestamp = length / fps = 0.2667 s" in msg
+    assert msg.endswith("(the segment is 1 frame(s) short)") and "episode 2" not in msg
+    assert ds.images("side").shape == (24, 32, 32, 3)  # the other camera is fine
+    # within half a frame (how from_timestamp is read) is no error
+    _edit_episode_meta(root, 1, **{f"{key}/to_timestamp": 15.6 / fps})
+    _edit_episode_meta(root, 2, **{f"{key}/from_timestamp": 16 / fps, f"{key}/to_timestamp": 24 / fps})
+    (root / "videos/observation.images.side/chunk-000/file-000.mp4").replace(video)
+    assert LeRobotDataset(root).images("front").shape == (24, 32, 32, 3)
+    _edit_episode_meta(root, 0, **{f"{key}/to_timestamp": float("nan")})
+    with pytest.raises(
+        DatasetError,
+        match=r"episode 0 metadata: videos/observation\.images\.front/to_timestamp nan must be a",
+    ):
+        LeRobotDataset(root).images("front")
+
+
+@pytest.mark.parametrize(
+    ("names", "given"),
+    [
+        (list(NAMES[:5]), r"\['j0\.pos', 'j1\.pos', 'j2\.pos', 'j3\.pos', 'j4\.pos'\] \(5 names\)"),
+        ({"motors": [*NAMES, "extra"]}, r"\{'motors': \[.*'extra'\]\} \(7 names\)"),
+        ("j0.pos", r"'j0\.pos' \(not a list of names\)"),
+    ],
+    ids=["short-list", "long-motors-dict", "a-string"],
+)
+@pytest.mark.parametrize("feature", ["action", "observation.state"])
+def test_vector_names_of_the_wrong_length_are_refused(tmp_path, feature, names, given):
+    """Names that do not match the shape used to be replaced by '0'..'5' silently, and those went into the
+    exported spec as the served action names."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    _edit_info(root, lambda i: i["features"][feature].update(names=names))
+    with pytest.raises(
+        DatasetError, match=rf"feature '{feature}' has shape \[6\] but names {given}; expected 6 strings"
+    ):
+        LeRobotDataset(root)
+
+
+def test_vector_names_null_or_a_motors_dict_are_read(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    _edit_info(root, lambda i: i["features"]["action"].update(names=None))
+    _edit_info(root, lambda i: i["features"]["observation.state"].update(names={"motors": list(NAMES)}))
+    ds = LeRobotDataset(root)
+    assert ds.action_names == tuple(f"{i}" for i in range(6)) and ds.state_names == NAMES
+
+
+@pytest.mark.parametrize(
+    ("shape", "names"),
+    [
+        ([24, 40, 3], ["height", "width", "channels"]),  # what LeRobot and this writer write
+        ([24, 40, 3], ["height", "width", "channel"]),  # LeRobot v2.0 ports
+        ([24, 40, 3], None),
+        ([3, 24, 40], None),
+        ([3, 24, 40], ["channels", "height", "width"]),
+        ([3, 24, 40], ["c", "h", "w"]),  # names that mark no channel axis: the 3 decides
+    ],
+)
+def test_image_shape_is_read_like_lerobot(tmp_path, shape, names):
+    """[3, H, W] without names used to be read as H=3, W=H: every frame resized to garbage, no error."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(24, 40))
+    ref = LeRobotDataset(root).images("front")
+    _edit_info(root, lambda i: i["features"]["observation.images.front"].update(shape=shape, names=names))
+    ds = LeRobotDataset(root)
+    assert ds.image_sizes["front"] == (24, 40)
+    np.testing.assert_array_equal(ds.images("front"), ref)
+
+
+@pytest.mark.parametrize(
+    ("shape", "names", "needle"),
+    [
+        (
+            [3, 5, 3],
+            None,
+            r"shape \[3, 5, 3\] and names None; cannot tell which axis holds the colour channels",
+        ),
+        ([24, 40, 1], None, r"shape \[24, 40, 1\] and names None; cannot tell which axis"),
+        ([24, 40], None, r"shape \[24, 40\]; expected three positive integers"),
+        ([24, 0, 3], None, r"shape \[24, 0, 3\]; expected three positive integers"),
+        (
+            [40, 24, 3],
+            ["height", "width", "channels"],
+            r"shape \[40, 24, 3\] .*so frames of 40x24 \(HxW\), but its info says"
+            r" \{'video\.height': 24, 'video\.width': 40\}",
+        ),
+    ],
+    ids=["3-at-both-ends", "no-3", "two-axes", "zero", "disagrees-with-video-info"],
+)
+def test_image_shapes_that_cannot_be_read_are_refused(tmp_path, shape, names, needle):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(24, 40))
+    _edit_info(root, lambda i: i["features"]["observation.images.front"].update(shape=shape, names=names))
+    with pytest.raises(DatasetError, match=r"feature 'observation\.images\.front' has " + needle):
+        LeRobotDataset(root)
+
+
+@pytest.mark.parametrize("video", [True, False])
+def test_declared_image_size_is_checked_against_the_frames(tmp_path, video):
+    """A shape that disagrees with the stored frames (and no video.height/width to catch it on open) used to
+    be resized away silently."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(24, 40), video=video)
+
+    def edit(i):
+        f = i["features"]["observation.images.side"]
+        f["shape"] = [32, 40, 3]
+        for k in ("video.height", "video.width"):
+            f["info"].pop(k, None)
+
+    _edit_info(root, edit)
+    ds = LeRobotDataset(root)
+    assert ds.image_sizes["side"] == (32, 40)
+    where = (
+        r"video '.*observation\.images\.side/chunk-000/file-000\.mp4' \(camera 'side'\) has 24x40 \(HxW\) frames"
+        if video
+        else r"frame 0 of 'observation\.images\.side' \(camera 'side', in the data files under .*\) is 24x40"
+    )
+    with pytest.raises(DatasetError, match=where + r".*meta/info\.json declares 32x40"):
+        ds.images("side", (16, 16))
+    assert ds.images("front").shape == (4, 24, 40, 3)
+
+
+@pytest.mark.parametrize("video", [True, False])
+def test_a_single_observation_image_is_the_camera_image(tmp_path, video):
+    """lerobot/pusht-style datasets name their one camera 'observation.image'; they used to be refused."""
+    root = write_synthetic_dataset(
+        tmp_path / "ds", episodes=2, frames=4, image_size=(32, 32), cameras=("front",), video=video
+    )
+    ref = LeRobotDataset(root).images("front")
+    old, new = "observation.images.front", "observation.image"
+    _edit_info(root, lambda i: i["features"].update({new: i["features"].pop(old)}))
+    if video:
+        (root / "videos" / old).rename(root / "videos" / new)
+        p = root / "meta/episodes/chunk-000/file-000.parquet"
+        t = pq.read_table(p)
+        pq.write_table(t.rename_columns([c.replace(old, new) for c in t.column_names]), p)
+    else:
+        p = root / "data/chunk-000/file-000.parquet"
+        t = pq.read_table(p)
+        pq.write_table(t.rename_columns([c.replace(old, new) for c in t.column_names]), p)
+    ds = LeRobotDataset(root)
+    assert ds.cameras == ("image",) and ds.camera_keys == (new,) and ds.image_sizes == {"image": (32, 32)}
+    np.testing.assert_array_equal(ds.images("image"), ref)
+    np.testing.assert_allclose(ds.intrinsics["image"], intrinsics_from_fov(32, 32, 60.0), rtol=1e-6)
+    assert ds.frame(5)["images"]["image"].shape == (32, 32, 3)
+
+    _edit_info(root, lambda i: i["features"].update({"observation.images.image": i["features"][new]}))
+    with pytest.raises(
+        DatasetError, match=r"declares both 'observation\.image' and 'observation\.images\.image'"
+    ):
         LeRobotDataset(root)

@@ -38,6 +38,7 @@ from nr3d_serve.errors import ConfigError, DatasetError
 
 CODEBASE_VERSION = "v3.0"
 IMAGE_PREFIX = "observation.images."
+SINGLE_IMAGE_KEY = "observation.image"  # LeRobot datasets with one camera (pusht); read as camera "image"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -76,14 +77,24 @@ def _column_to_matrix(col: pa.ChunkedArray, dim: int, what: str) -> np.ndarray:
     return flat.reshape(len(arr), dim)
 
 
-def _names_of(feature: Mapping[str, Any], dim: int) -> tuple[str, ...]:
-    """Feature ``names`` as a flat tuple: v3.0 writes a list; some converted datasets a {"motors": [...]} dict."""
-    names = feature.get("names")
+def _names_of(feature: Mapping[str, Any], dim: int, key: str, info_path: Path) -> tuple[str, ...]:
+    """Feature ``names`` as a flat tuple: v3.0 writes a list; some converted datasets a {"motors": [...]} dict.
+
+    No names (null, or a dict of several lists) -> "0".."D-1". A list that does not hold D strings is refused:
+    the names go into the exported spec as the served action names, so made-up ones would hide the mistake.
+    """
+    given = names = feature.get("names")
     if isinstance(names, Mapping):
         names = next(iter(names.values()), None) if len(names) == 1 else None
+    if names is None:
+        return tuple(f"{i}" for i in range(dim))
     if isinstance(names, (list, tuple)) and len(names) == dim and all(isinstance(n, str) for n in names):
         return tuple(names)
-    return tuple(f"{i}" for i in range(dim))
+    count = f"{len(names)} names" if isinstance(names, (list, tuple)) else "not a list of names"
+    raise DatasetError(
+        f"{str(info_path)!r}: feature {key!r} has shape [{dim}] but names {given!r} ({count}); expected {dim}"
+        " strings, one per dimension (fix the names in meta/info.json, or set them to null for '0'..'D-1')"
+    )
 
 
 def _vector_dim(feature: Mapping[str, Any], key: str, info_path: Path) -> int:
@@ -100,6 +111,55 @@ def _vector_dim(feature: Mapping[str, Any], key: str, info_path: Path) -> int:
             f"{str(info_path)!r}: feature {key!r} has shape {shape!r}; expected [D] with an integer D >= 1"
         )
     return int(shape[0])
+
+
+def _image_hw(feature: Mapping[str, Any], key: str, info_path: Path) -> tuple[int, int]:
+    """(H, W) of an image/video feature's three-axis ``shape``, read the way LeRobot reads it.
+
+    Names decide when they mark a channel axis: last name "channel"/"channels" -> (H, W, C), first -> (C, H, W).
+    Otherwise the channel axis is the first or last one of size 3; a shape with 3 at both ends, or at neither,
+    is refused. ``info.video.height`` / ``video.width``, when given, must agree.
+    """
+    shape = feature.get("shape")
+    if not (
+        isinstance(shape, (list, tuple))
+        and len(shape) == 3
+        and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in shape)
+    ):
+        raise DatasetError(
+            f"{str(info_path)!r}: feature {key!r} has shape {shape!r}; expected three positive integers,"
+            " (H, W, 3) or (3, H, W)"
+        )
+    names = feature.get("names")
+    marks = (
+        [str(n).lower() in ("channel", "channels") for n in names]
+        if isinstance(names, (list, tuple)) and len(names) == 3
+        else [False, False, False]
+    )
+    if marks[2] and not marks[0]:
+        channels_last = True
+    elif marks[0] and not marks[2]:
+        channels_last = False
+    elif (shape[0] == 3) != (shape[2] == 3):
+        channels_last = shape[2] == 3
+    else:
+        raise DatasetError(
+            f"{str(info_path)!r}: feature {key!r} has shape {list(shape)} and names {names!r}; cannot tell which"
+            ' axis holds the colour channels: expected names ["height", "width", "channels"] (or ["channels",'
+            ' "height", "width"]), or a shape with 3 at exactly one end'
+        )
+    h, w = (shape[0], shape[1]) if channels_last else (shape[1], shape[2])
+    info = feature.get("info") or {}
+    declared = {"video.height": h, "video.width": w}
+    wrong = {
+        k: info[k] for k, v in declared.items() if isinstance(info, Mapping) and k in info and info[k] != v
+    }
+    if wrong:
+        raise DatasetError(
+            f"{str(info_path)!r}: feature {key!r} has shape {list(shape)} (names {names!r}), so frames of"
+            f" {h}x{w} (HxW), but its info says {wrong}; expected the two to agree"
+        )
+    return int(h), int(w)
 
 
 class _RunningStats:
@@ -580,29 +640,34 @@ class LeRobotDataset:
                 f"{str(info_path)!r}: features {bad} are not mappings; expected {{'dtype': ..., 'shape': [...]}}"
             )
         self.camera_keys = tuple(
-            k for k, f in feats.items() if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("video", "image")
+            k
+            for k, f in feats.items()
+            if (k.startswith(IMAGE_PREFIX) or k == SINGLE_IMAGE_KEY) and f.get("dtype") in ("video", "image")
         )
         if not self.camera_keys:
             raise DatasetError(
-                f"{str(info_path)!r} declares no camera features; expected 'observation.images.<cam>' with dtype"
-                f" video or image, found features {sorted(feats)}"
+                f"{str(info_path)!r} declares no camera features; expected 'observation.images.<cam>' (or a"
+                f" single 'observation.image') with dtype video or image, found features {sorted(feats)}"
             )
         if ACTION_KEY not in feats:
             raise DatasetError(f"{str(info_path)!r} has no 'action' feature; found features {sorted(feats)}")
-        self.cameras = tuple(k[len(IMAGE_PREFIX) :] for k in self.camera_keys)
+        # 'observation.image' (one camera, e.g. lerobot/pusht) is the camera "image"
+        self.cameras = tuple(
+            "image" if k == SINGLE_IMAGE_KEY else k[len(IMAGE_PREFIX) :] for k in self.camera_keys
+        )
+        if len(set(self.cameras)) != len(self.cameras):
+            raise DatasetError(
+                f"{str(info_path)!r} declares both {SINGLE_IMAGE_KEY!r} and '{IMAGE_PREFIX}image', two cameras"
+                " named 'image'; expected one of them"
+            )
         self.image_sizes: dict[str, tuple[int, int]] = {}
         for c, k in zip(self.cameras, self.camera_keys, strict=True):
-            shape = feats[k].get("shape", [])
-            names = feats[k].get("names") or []
-            if len(shape) != 3:
-                raise DatasetError(f"feature {k!r} has shape {shape}; expected (H, W, 3)")
             # LeRobot writes (H, W, C) with names [height, width, channels]; a few datasets are channel-first.
-            h, w = (shape[1], shape[2]) if list(names)[:1] == ["channels"] else (shape[0], shape[1])
-            self.image_sizes[c] = (int(h), int(w))
+            self.image_sizes[c] = _image_hw(feats[k], k, info_path)
         a_dim = _vector_dim(feats[ACTION_KEY], ACTION_KEY, info_path)
-        self.action_names = _names_of(feats[ACTION_KEY], a_dim)
+        self.action_names = _names_of(feats[ACTION_KEY], a_dim, ACTION_KEY, info_path)
         s_dim = _vector_dim(feats[STATE_KEY], STATE_KEY, info_path) if STATE_KEY in feats else 0
-        self.state_names = _names_of(feats[STATE_KEY], s_dim) if s_dim else ()
+        self.state_names = _names_of(feats[STATE_KEY], s_dim, STATE_KEY, info_path) if s_dim else ()
         self._load_tables(s_dim, a_dim)
         self._image_cache: dict[tuple[str, tuple[int, int] | None], np.ndarray] = {}
 
@@ -797,7 +862,7 @@ class LeRobotDataset:
         return sorted(rows, key=lambda r: int(r["episode_index"]))
 
     def _decode(self, camera: str, size: tuple[int, int] | None) -> np.ndarray:
-        key = IMAGE_PREFIX + camera
+        key = self.camera_keys[self.cameras.index(camera)]
         h, w = size or self.image_sizes[camera]
         out = np.empty((self.num_frames, h, w, 3), dtype=np.uint8)
 
@@ -815,6 +880,12 @@ class LeRobotDataset:
                 img = None if raw is None else cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
                 if img is None:
                     raise DatasetError(f"frame {i} of {key!r}: image bytes missing or undecodable")
+                if img.shape[:2] != self.image_sizes[camera]:
+                    raise DatasetError(
+                        f"frame {i} of {key!r} (camera {camera!r}, in the data files under"
+                        f" {str(self.root / 'data')!r}) is {img.shape[0]}x{img.shape[1]} (HxW); meta/info.json"
+                        f" declares {self.image_sizes[camera][0]}x{self.image_sizes[camera][1]}"
+                    )
                 put(i, img)
             return out
         tmpl = self.info.get("video_path") or VIDEO_PATH
@@ -830,11 +901,12 @@ class LeRobotDataset:
                 start = round(float(r[f"videos/{key}/from_timestamp"]) * self.fps)
             except KeyError as e:
                 raise DatasetError(f"episode {ep.index} metadata lacks the video column {e.args[0]!r}") from e
-            except (TypeError, ValueError) as e:
+            except (TypeError, ValueError, OverflowError) as e:
                 raise DatasetError(
                     f"episode {ep.index} metadata: videos/{key}/ chunk_index, file_index and from_timestamp must"
                     f" be numbers ({e})"
                 ) from e
+            self._check_span(ep, r, key, camera, path)
             rows = wanted.setdefault(path, {})
             taken = [k for k in range(start, start + ep.length) if k in rows]
             if start < 0 or taken:
@@ -852,16 +924,54 @@ class LeRobotDataset:
                 )
             rows.update({start + j: ep.from_index + j for j in range(ep.length)})
         for path, rows in wanted.items():
-            n = self._read_video(path, lambda k, bgr, rows=rows: put(rows[k], bgr) if k in rows else None)
+            n = self._read_video(
+                path,
+                lambda k, bgr, rows=rows: put(rows[k], bgr) if k in rows else None,
+                (camera, self.image_sizes[camera]),
+            )
             if n <= max(rows):
                 raise DatasetError(
                     f"video {str(path)!r} has {n} frames; the episode metadata needs {max(rows) + 1}"
                 )
         return out
 
+    def _check_span(self, ep: EpisodeInfo, r: Mapping[str, Any], key: str, camera: str, path: Path) -> None:
+        """Episode ``ep``'s video segment [from_timestamp, to_timestamp) must hold its ``length`` frames, to the
+        nearest frame (the rounding that places from_timestamp); skipped when to_timestamp is not given."""
+        t0, t1 = float(r[f"videos/{key}/from_timestamp"]), r.get(f"videos/{key}/to_timestamp")
+        if t1 is None:
+            return
+        try:
+            t1 = float(t1)
+        except (TypeError, ValueError):
+            t1 = math.nan
+        span = (t1 - t0) * self.fps
+        if not math.isfinite(span):
+            raise DatasetError(
+                f"episode {ep.index} metadata: videos/{key}/to_timestamp"
+                f" {r[f'videos/{key}/to_timestamp']!r} must be a finite number"
+            )
+        if round(span) == ep.length:
+            return
+        off = round(span) - ep.length
+        why = f"{-off} frame(s) short" if off < 0 else f"{off} frame(s) too long"
+        raise DatasetError(
+            f"episode {ep.index}, camera {camera!r}: its segment of {str(path)!r} runs from videos/{key}/"
+            f"from_timestamp {t0:.4f} to to_timestamp {t1:.4f}, {t1 - t0:.4f} s = {span:.2f} frames at fps"
+            f" {self.fps:g}, but the episode's length is {ep.length} frames; expected to_timestamp -"
+            f" from_timestamp = length / fps = {ep.length / self.fps:.4f} s (the segment is {why})"
+        )
+
     @staticmethod
-    def _read_video(path: Path, visit: Callable[[int, np.ndarray], None]) -> int:
-        """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frame count."""
+    def _read_video(
+        path: Path,
+        visit: Callable[[int, np.ndarray], None],
+        expect: tuple[str, tuple[int, int]] | None = None,
+    ) -> int:
+        """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frame count.
+
+        ``expect``: (camera, (H, W)) the frames must have, as meta/info.json declares them.
+        """
         if not path.is_file():
             raise DatasetError(f"video file {str(path)!r} is missing")
         cap = cv2.VideoCapture(str(path))
@@ -876,6 +986,11 @@ class LeRobotDataset:
                 ok, bgr = cap.read()
                 if not ok:
                     break
+                if expect is not None and bgr.shape[:2] != expect[1]:
+                    raise DatasetError(
+                        f"video {str(path)!r} (camera {expect[0]!r}) has {bgr.shape[0]}x{bgr.shape[1]} (HxW)"
+                        f" frames; meta/info.json declares {expect[1][0]}x{expect[1][1]}"
+                    )
                 visit(k, bgr)
                 k += 1
         finally:
