@@ -305,19 +305,19 @@ def test_an_episode_whose_video_is_a_frame_short_is_named_not_the_next_one(tmp_p
     assert msg.startswith("episode 1, camera 'front': its segment of '") and "file-000.mp4' runs from" in msg
     assert "from_timestamp 0.2667 to to_timestamp 0.5000, 0.2333 s = 7.00 frames at fps 30" in msg
     assert "length is 8 frames; expected to_timestamp - from_timestamp = length / fps = 0.2667 s" in msg
-    assert msg.endswith("(the segment is 1 frame(s) short)") and "episode 2" not in msg
+    assert "(the segment is 1 frame(s) short); episode 2's segment" in msg
+    assert msg.endswith("then overlaps episode 1's frames")
     assert ds.images("side").shape == (24, 32, 32, 3)  # the other camera is fine
     # within half a frame (how from_timestamp is read) is no error
     _edit_episode_meta(root, 1, **{f"{key}/to_timestamp": 15.6 / fps})
     _edit_episode_meta(root, 2, **{f"{key}/from_timestamp": 16 / fps, f"{key}/to_timestamp": 24 / fps})
     (root / "videos/observation.images.side/chunk-000/file-000.mp4").replace(video)
     assert LeRobotDataset(root).images("front").shape == (24, 32, 32, 3)
+    # a segment end that disagrees with the length is only a diagnosis: the frames come from from_timestamp
+    # and the length, so where nothing else is wrong the episode decodes as before
     _edit_episode_meta(root, 0, **{f"{key}/to_timestamp": float("nan")})
-    with pytest.raises(
-        DatasetError,
-        match=r"episode 0 metadata: videos/observation\.images\.front/to_timestamp nan must be a",
-    ):
-        LeRobotDataset(root).images("front")
+    _edit_episode_meta(root, 2, **{f"{key}/to_timestamp": 30 / fps})
+    assert LeRobotDataset(root).images("front").shape == (24, 32, 32, 3)
 
 
 @pytest.mark.parametrize(

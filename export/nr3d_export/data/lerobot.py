@@ -891,6 +891,9 @@ class LeRobotDataset:
         tmpl = self.info.get("video_path") or VIDEO_PATH
         # video file -> {frame number in the file: global row}; each file is then decoded once, in order.
         wanted: dict[Path, dict[int, int]] = {}
+        spans: dict[
+            int, str
+        ] = {}  # episode -> what is wrong with its segment (a diagnosis, see _span_problem)
         for ep, r in zip(self.episodes, self._episode_rows, strict=True):
             try:
                 path = self.root / tmpl.format(
@@ -906,16 +909,20 @@ class LeRobotDataset:
                     f"episode {ep.index} metadata: videos/{key}/ chunk_index, file_index and from_timestamp must"
                     f" be numbers ({e})"
                 ) from e
-            self._check_span(ep, r, key, camera, path)
+            span = self._span_problem(ep, r, key, camera, path)
+            if span is not None:
+                spans[ep.index] = span
             rows = wanted.setdefault(path, {})
             taken = [k for k in range(start, start + ep.length) if k in rows]
             if start < 0 or taken:
                 # two episodes on the same frames (or before the file's start) would leave rows undecoded
-                where = (
-                    f"which episode {int(self.episode_index[rows[taken[0]]])} already uses"
-                    if taken
-                    else "before the file's first frame"
-                )
+                owner = int(self.episode_index[rows[taken[0]]]) if taken else None
+                if owner in spans:  # the earlier episode's own segment is the likely cause: say that first
+                    raise DatasetError(
+                        f"{spans[owner]}; episode {ep.index}'s segment, which starts where the file has it,"
+                        f" then overlaps episode {owner}'s frames"
+                    )
+                where = f"which episode {owner} already uses" if taken else "before the file's first frame"
                 raise DatasetError(
                     f"episode {ep.index}: videos/{key}/from_timestamp"
                     f" {float(r[f'videos/{key}/from_timestamp'])!r} puts it on frames"
@@ -930,32 +937,38 @@ class LeRobotDataset:
                 (camera, self.image_sizes[camera]),
             )
             if n <= max(rows):
+                hint = "".join(f"; {m}" for m in spans.values())
                 raise DatasetError(
-                    f"video {str(path)!r} has {n} frames; the episode metadata needs {max(rows) + 1}"
+                    f"video {str(path)!r} has {n} frames; the episode metadata needs {max(rows) + 1}{hint}"
                 )
         return out
 
-    def _check_span(self, ep: EpisodeInfo, r: Mapping[str, Any], key: str, camera: str, path: Path) -> None:
-        """Episode ``ep``'s video segment [from_timestamp, to_timestamp) must hold its ``length`` frames, to the
-        nearest frame (the rounding that places from_timestamp); skipped when to_timestamp is not given."""
+    def _span_problem(
+        self, ep: EpisodeInfo, r: Mapping[str, Any], key: str, camera: str, path: Path
+    ) -> str | None:
+        """What is wrong with episode ``ep``'s video segment [from_timestamp, to_timestamp), or None: it should
+        hold its ``length`` frames to the nearest frame (the rounding that places from_timestamp).
+
+        Only a diagnosis: the frames are taken from from_timestamp and the length, so a segment that disagrees
+        is reported only when it explains a failure (an overlap with the next episode, a video too short)."""
         t0, t1 = float(r[f"videos/{key}/from_timestamp"]), r.get(f"videos/{key}/to_timestamp")
         if t1 is None:
-            return
+            return None
         try:
             t1 = float(t1)
         except (TypeError, ValueError):
             t1 = math.nan
         span = (t1 - t0) * self.fps
         if not math.isfinite(span):
-            raise DatasetError(
+            return (
                 f"episode {ep.index} metadata: videos/{key}/to_timestamp"
-                f" {r[f'videos/{key}/to_timestamp']!r} must be a finite number"
+                f" {r[f'videos/{key}/to_timestamp']!r} is not a finite number"
             )
         if round(span) == ep.length:
-            return
+            return None
         off = round(span) - ep.length
         why = f"{-off} frame(s) short" if off < 0 else f"{off} frame(s) too long"
-        raise DatasetError(
+        return (
             f"episode {ep.index}, camera {camera!r}: its segment of {str(path)!r} runs from videos/{key}/"
             f"from_timestamp {t0:.4f} to to_timestamp {t1:.4f}, {t1 - t0:.4f} s = {span:.2f} frames at fps"
             f" {self.fps:g}, but the episode's length is {ep.length} frames; expected to_timestamp -"
