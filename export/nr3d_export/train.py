@@ -459,13 +459,12 @@ def train(
         from nr3d_export.depth_pretrain import pretrain_depth
 
         pairs = DepthPairs(ds, pcfg, train_eps, batch_size=tcfg.batch_size, seed=tcfg.seed)
-        say(
-            f"pretraining the depth net for {tcfg.depth_pretrain_steps} steps on {len(pairs.images)} RGB-D pairs"
-        )
+        say(f"pretraining the depth net for {tcfg.depth_pretrain_steps} steps on {len(pairs)} RGB-D pairs")
         depth_losses = pretrain_depth(
             policy, pairs, tcfg.depth_pretrain_steps, tcfg.depth_pretrain_lr, device=dev
         )
         say(f"depth pretraining: scale-shift-invariant loss {depth_losses[0]:.4g} -> {depth_losses[-1]:.4g}")
+        del pairs  # its resized depth maps are not needed for the rest of the run
         policy.train()
     ema = copy.deepcopy(policy).eval() if tcfg.ema_decay > 0 else None
     groups = policy.parameter_groups(tcfg)  # no decay on norms/biases/embeddings; backbone at lr_backbone

@@ -15,9 +15,9 @@ from nr3d_export.checkpoint import load_checkpoint
 from nr3d_export.config import get_config
 from nr3d_export.data.lerobot import LeRobotDataset
 from nr3d_export.data.synthetic import write_synthetic_dataset
-from nr3d_export.data.torch_dataset import BCDataset
+from nr3d_export.data.torch_dataset import BCDataset, DepthPairs
 from nr3d_export.model.policy import build_policy
-from nr3d_export.train import lr_factor, main, restore_rng, resume_seeds, train
+from nr3d_export.train import lr_factor, main, restore_rng, resume_seeds, split_episodes, train
 
 from nr3d_serve.errors import ConfigError
 
@@ -78,6 +78,106 @@ def test_batches_have_the_loss_format_and_pad_past_the_episode_end(dataset):
     assert a["images"].shape == (1, 2, 48, 40, 3)
     # a crop of 0.75 of each side zooms in: focal lengths grow by 1/0.75 on top of the resize
     np.testing.assert_allclose(a["intrinsics"][0, 0, 0, 0].item(), k[0, 0] / 0.75, rtol=0.03)
+
+
+# Built in a fresh process so its resident memory is the datasets' alone: the images of three 40-frame episodes,
+# stored at 24x32, are decoded at 192x256 for two cameras (35 MiB), far above the interpreter's own noise.
+_MEMORY_PROBE = """
+import json, sys
+import torch
+from nr3d_export.config import get_config
+from nr3d_export.data.lerobot import LeRobotDataset
+from nr3d_export.data.torch_dataset import BCDataset
+from nr3d_export.train import split_episodes
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+ds = LeRobotDataset(sys.argv[1])
+cfg = get_config("tiny", image_size=(192, 256), chunk_size=5).policy
+train_eps, val_eps = split_episodes(ds.num_episodes, 0.34, 0)
+ds.frame(0)  # decodes the small stored-size frames (0.5 MiB): OpenCV's and FFmpeg's own memory is in place
+before = rss()
+train = BCDataset(ds, cfg, ds.intrinsics, train_eps, augment=True)
+val = BCDataset(ds, cfg, ds.intrinsics, val_eps)
+grown = rss() - before
+print(json.dumps({"grown": grown, "decoded": sum(im.nbytes for im in train.images), "val": val_eps}))
+"""
+
+
+def test_training_and_validation_datasets_share_one_decoded_copy_of_the_frames(tmp_path):
+    """nr3d-train builds a training and a validation BCDataset on one reader: the frames are decoded once, into
+    one uint8 array per camera that the reader caches and both datasets index (each its own episodes' rows), not
+    three copies of all N frames."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=40, image_size=(24, 32))
+    size = (192, 256)
+    ds = LeRobotDataset(root)
+    cfg = get_config("tiny", image_size=size, chunk_size=5).policy
+    train_eps, val_eps = split_episodes(ds.num_episodes, 0.34, 0)
+    assert train_eps and val_eps
+    train = BCDataset(ds, cfg, ds.intrinsics, train_eps, augment=True, seed=2)
+    val = BCDataset(ds, cfg, ds.intrinsics, val_eps)
+    decoded = {c: ds.images(c, size) for c in cfg.cameras}  # the reader's cache: the same arrays again
+    assert len(train.images) == len(val.images) == len(cfg.cameras) == 2
+    buffers = set()
+    for c, tr, va in zip(cfg.cameras, train.images, val.images, strict=True):
+        assert tuple(tr.shape) == (ds.num_frames, *size, 3) and tr.dtype == torch.uint8
+        assert np.shares_memory(tr.numpy(), va.numpy()) and np.shares_memory(tr.numpy(), decoded[c])
+        assert tr.data_ptr() == va.data_ptr() == decoded[c].ctypes.data
+        buffers |= {(t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()) for t in (tr, va)}
+    # all the decoded image storage the reader and both datasets hold: one array per camera, 1x the decoded size
+    one_copy = sum(a.nbytes for a in decoded.values())
+    assert one_copy == 2 * ds.num_frames * 192 * 256 * 3
+    assert sum(n for _, n in buffers) == one_copy
+
+    # each dataset's samples are exactly the reader's rows of its own episodes
+    kept = {c: a.copy() for c, a in decoded.items()}
+    for data, eps in ((train, train_eps), (val, val_eps)):
+        rows = np.concatenate([np.arange(ds.episodes[e].from_index, ds.episodes[e].to_index) for e in eps])
+        np.testing.assert_array_equal(data.frames.numpy(), rows)
+        b = data.batch(torch.arange(len(data)))  # the training set's are random crops of these frames
+        assert b["images"].shape == (len(rows), 2, *size, 3)
+        data.augment = False
+        b = data.batch(torch.arange(len(data)))
+        for n, c in enumerate(cfg.cameras):
+            np.testing.assert_array_equal(b["images"][:, n].numpy(), decoded[c][rows])
+        np.testing.assert_array_equal(b["state"].numpy(), ds.state[rows])
+        np.testing.assert_array_equal(b["actions"][:, 0].numpy(), ds.action[rows])
+    for c in cfg.cameras:  # batches and crops are new tensors: nothing wrote into the shared frames
+        np.testing.assert_array_equal(decoded[c], kept[c])
+
+    # and in memory: building both datasets grows the resident set by about one decoded copy, not two or three
+    probe = subprocess.run(
+        [sys.executable, "-c", _MEMORY_PROBE, str(root)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert probe.returncode == 0, probe.stderr
+    got = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert got["decoded"] == one_copy and got["val"] == val_eps
+    assert 0.8 * one_copy < got["grown"] < 1.4 * one_copy, (got["grown"] / one_copy, got)
+
+
+def test_depth_pairs_index_the_shared_frames(tmp_path):
+    """Depth pretraining's RGB-D pairs view the reader's decoded frames too, and draw the same pairs as when
+    they held their own copy: pair k is frame rows[k % R] of camera k // R."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=10, image_size=(32, 32), depth=True)
+    ds = LeRobotDataset(root)
+    cfg = get_config("tiny", image_size=(24, 40)).policy
+    pairs = DepthPairs(ds, cfg, [0, 2], batch_size=6, batches_per_pass=3, seed=5)
+    rows = np.r_[0:10, 20:30]
+    assert len(pairs) == 2 * len(rows)
+    for c, im in zip(("front", "side"), pairs.images, strict=True):
+        assert np.shares_memory(im.numpy(), ds.images(c, (24, 40)))
+    gen = torch.Generator().manual_seed(5)
+    copied = np.concatenate([ds.images(c, (24, 40))[rows] for c in ("front", "side")])  # the old layout
+    for b in pairs:
+        ks = torch.randint(len(copied), (6,), generator=gen).numpy()
+        np.testing.assert_array_equal(b["images"].numpy(), copied[ks])
+        np.testing.assert_array_equal(b["depth"].numpy(), pairs.depth.numpy()[ks])
 
 
 def test_overfits_writes_checkpoint_and_plot_then_resumes(dataset, tmp_path, capsys):

@@ -2,8 +2,13 @@
 
 For frame t of an episode: every camera's image (uint8, resized to the config's image size), its intrinsics
 scaled to that size, state_t, and actions t..t+chunk-1, padded past the episode's end with the last action and
-flagged in ``action_is_pad``. Everything is decoded once and held as tensors, so a batch is one gather: on two
-CPU cores the data path costs next to nothing beside the model.
+flagged in ``action_is_pad``. Everything is decoded once and held in memory, so a batch is a gather: on two CPU
+cores the data path costs next to nothing beside the model.
+
+The decoded frames exist once: the images of a dataset are the reader's arrays (``LeRobotDataset.images``, one
+uint8 (N, H, W, 3) array per camera and size, all N frames), which ``torch.from_numpy`` views without a copy. The
+training and validation ``BCDataset`` of one reader (and ``DepthPairs``) index their own rows of those same
+arrays, and forked DataLoader workers share them copy-on-write (nothing writes to them).
 """
 
 from __future__ import annotations
@@ -57,10 +62,20 @@ def check_cameras(cfg: PolicyConfig, ds: LeRobotDataset, config_given_cameras: b
         )
 
 
+def shared_images(
+    ds: LeRobotDataset, cameras: Sequence[str], size: tuple[int, int]
+) -> tuple[torch.Tensor, ...]:
+    """The reader's decoded frames of ``cameras`` at ``size`` (H, W), one uint8 (N, H, W, 3) tensor per camera
+    that views its cached array (no copy): every caller with the same reader shares one buffer per camera."""
+    return tuple(torch.from_numpy(ds.images(c, size)) for c in cameras)
+
+
 class BCDataset(Dataset):
     """Chunked behaviour-cloning samples from the frames of ``episodes`` of a LeRobot dataset.
 
     ``intrinsics``: 3x3 per camera at the dataset's stored size (see :func:`dataset_intrinsics`).
+    ``images``: per camera the reader's uint8 (N_all, H, W, 3) frames at the config's size, shared (not copied)
+    with every other dataset built on ``ds``; ``frames`` are the global rows of this dataset's samples.
     ``augment``: random crops (``crop_scale`` of each side) resized back, intrinsics moved with them.
     """
 
@@ -88,8 +103,9 @@ class BCDataset(Dataset):
         self.crop_scale = crop_scale
         self._gen = torch.Generator().manual_seed(seed)
         H, W = cfg.image_size
-        # (N_all, N_cam, H, W, 3) uint8: decoded once at the model's size
-        self.images = torch.from_numpy(np.stack([ds.images(c, (H, W)) for c in cfg.cameras], axis=1))
+        # per camera (config order) uint8 (N_all, H, W, 3): the reader's frames decoded once at the model's size,
+        # viewed, not copied, so every BCDataset of one reader (training and validation) shares them
+        self.images = shared_images(ds, cfg.cameras, (H, W))
         ks = []
         for c in cfg.cameras:
             h0, w0 = ds.image_sizes[c]
@@ -124,7 +140,7 @@ class BCDataset(Dataset):
         """Samples ``ks`` (B,) stacked: images (B,N,H,W,3) uint8, intrinsics (B,N,3,3), state (B,S),
         actions (B,T,A), action_is_pad (B,T) — the ``Nr3dPolicy.loss`` batch."""
         rows = self.frames[ks]  # (B,)
-        images = self.images[rows]  # (B, N, H, W, 3)
+        images = torch.stack([im[rows] for im in self.images], dim=1)  # (B, N, H, W, 3), a new tensor
         intr = self.intrinsics.unsqueeze(0).expand(len(ks), -1, -1, -1).clone()  # (B, N, 3, 3)
         if self.augment:
             images, intr = self._random_crop(images, intr)
@@ -178,18 +194,26 @@ class DepthPairs:
         H, W = cfg.image_size
         eps = range(ds.num_episodes) if episodes is None else episodes
         rows = np.concatenate([np.arange(ds.episodes[e].from_index, ds.episodes[e].to_index) for e in eps])
-        imgs, depth = [], []
+        depth = []
         for c in cams:
-            imgs.append(ds.images(c, (H, W))[rows])
             # nearest neighbour: averaging depth across an object's edge would invent points in mid-air
             d = ds.depth(c)[rows]
             depth.append(np.stack([cv2.resize(x, (W, H), interpolation=cv2.INTER_NEAREST) for x in d]))
-        self.images = torch.from_numpy(np.concatenate(imgs))  # (M, H, W, 3)
-        self.depth = torch.from_numpy(np.concatenate(depth)).float()  # (M, H, W)
+        # pair k is row rows[k % R] of camera k // R: the images are the reader's shared arrays, not a copy
+        self.images = shared_images(ds, cams, (H, W))  # per camera (N_all, H, W, 3)
+        self.rows = torch.from_numpy(rows)  # (R,)
+        self.depth = torch.from_numpy(np.concatenate(depth)).float()  # (M, H, W), M = cameras * R
         self.batch_size, self.batches_per_pass = batch_size, batches_per_pass
         self._gen = torch.Generator().manual_seed(seed)
 
+    def __len__(self) -> int:
+        """The number of RGB-D pairs (cameras x frames)."""
+        return int(self.depth.shape[0])
+
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        n_rows = len(self.rows)
         for _ in range(self.batches_per_pass):
-            ks = torch.randint(len(self.images), (self.batch_size,), generator=self._gen)
-            yield {"images": self.images[ks], "depth": self.depth[ks]}
+            ks = torch.randint(len(self), (self.batch_size,), generator=self._gen)
+            cams, rows = (ks // n_rows).tolist(), self.rows[ks % n_rows].tolist()
+            images = torch.stack([self.images[c][r] for c, r in zip(cams, rows, strict=True)])  # (B, H, W, 3)
+            yield {"images": images, "depth": self.depth[ks]}
