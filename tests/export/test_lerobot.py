@@ -415,7 +415,7 @@ def test_declared_image_size_is_checked_against_the_frames(tmp_path, video):
     where = (
         r"video '.*observation\.images\.side/chunk-000/file-000\.mp4' \(camera 'side'\) has 24x40 \(HxW\) frames"
         if video
-        else r"frame 0 of 'observation\.images\.side' \(camera 'side', in the data files under .*\) is 24x40"
+        else r"frame 0 of 'observation\.images\.side' \(camera 'side', in '.*file-000\.parquet'\) is 24x40"
     )
     with pytest.raises(DatasetError, match=where + r".*meta/info\.json declares 32x40"):
         ds.images("side", (16, 16))
@@ -451,3 +451,85 @@ def test_a_single_observation_image_is_the_camera_image(tmp_path, video):
         DatasetError, match=r"declares both 'observation\.image' and 'observation\.images\.image'"
     ):
         LeRobotDataset(root)
+
+
+def _record_noise_png(root, lengths=(70, 50)):
+    """PNG frames (dtype "image") of random noise, which PNG cannot shrink; returns the frames per camera."""
+    rng = np.random.default_rng(3)
+    written = {"front": [], "side": []}
+    with LeRobotWriter(root, 30, "koch", ["front", "side"], (48, 64), NAMES, NAMES, video=False) as w:
+        for n in lengths:
+            for _ in range(n):
+                imgs = {c: rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for c in written}
+                for c, img in imgs.items():
+                    written[c].append(img)
+                w.add_frame(imgs, rng.normal(size=6), rng.normal(size=6), "pick")
+            w.save_episode()
+    return {c: np.stack(v) for c, v in written.items()}
+
+
+def test_opening_an_image_dataset_leaves_its_png_frames_on_disk(tmp_path):
+    """The PNG bytes of an image-dtype dataset are read when a camera is decoded, one row group at a time, not
+    held whole from the moment the dataset is opened."""
+    root = tmp_path / "ds"
+    written = _record_noise_png(root)
+    data = pq.ParquetFile(root / "data/chunk-000/file-000.parquet")
+    assert data.metadata.num_row_groups == 2  # 120 frames in row groups of 100
+    png_bytes = sum(
+        len(cell["bytes"])
+        for c in written
+        for cell in data.read(columns=[f"observation.images.{c}"])[0].to_pylist()
+    )
+    assert png_bytes > 2_000_000  # noise: ~18 kB per frame and camera
+    before = pa.total_allocated_bytes()
+    ds = LeRobotDataset(root)
+    held = pa.total_allocated_bytes() - before  # Arrow memory the open reader keeps
+    assert held < 0.02 * png_bytes, (held, png_bytes)
+    assert not any(isinstance(v, (pa.Table, pa.ChunkedArray, pa.Array)) for v in vars(ds).values())
+    assert ds.num_frames == 120 and ds.state.shape == (120, 6)
+    for c, frames in written.items():  # PNG is lossless: every frame back exactly, across the row groups
+        np.testing.assert_array_equal(ds.images(c), frames)
+    assert pa.total_allocated_bytes() - before < 0.02 * png_bytes  # nothing of the column kept after decoding
+
+
+def test_image_frames_land_on_their_index_rows_across_files_and_row_groups(tmp_path):
+    """Data files from elsewhere: rows in any order, spread over several files and row groups; each decoded frame
+    goes to the row of its ``index`` column, and a missing frame is reported by that index."""
+    root = tmp_path / "ds"
+    written = _record_noise_png(root, lengths=(9, 14))
+    ref = LeRobotDataset(root)
+    small = {c: ref.images(c, (24, 32)) for c in written}
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    order = np.random.default_rng(0).permutation(table.num_rows)
+    path.unlink()
+    for f, part in enumerate(np.array_split(order, 2)):
+        pq.write_table(
+            table.take(pa.array(part)), root / f"data/chunk-000/file-{f:03d}.parquet", row_group_size=4
+        )
+    assert pq.ParquetFile(root / "data/chunk-000/file-001.parquet").metadata.num_row_groups == 3
+    ds = LeRobotDataset(root)
+    np.testing.assert_array_equal(ds.state, ref.state)
+    np.testing.assert_array_equal(ds.action, ref.action)
+    for c, frames in written.items():
+        np.testing.assert_array_equal(ds.images(c), frames)
+        np.testing.assert_array_equal(ds.images(c, (24, 32)), small[c])
+    with pytest.raises(
+        DatasetError, match=r"file-000\.parquet' has 12 rows; it had 23 when the dataset was opened"
+    ):
+        ref.images("front", (12, 16))  # opened on the one file since replaced
+
+    # frame 17's PNG cell emptied in the second file (where the shuffle put it): the error names frame 17
+    second = root / "data/chunk-000/file-001.parquet"
+    t = pq.read_table(second)
+    col = "observation.images.side"
+    cells = [
+        None if i == 17 else cell for i, cell in zip(t["index"].to_pylist(), t[col].to_pylist(), strict=True)
+    ]
+    assert None in cells
+    t = t.set_column(t.schema.get_field_index(col), col, pa.array(cells, t.schema.field(col).type))
+    pq.write_table(t, second, row_group_size=4)
+    ds = LeRobotDataset(root)
+    np.testing.assert_array_equal(ds.images("front"), written["front"])
+    with pytest.raises(DatasetError, match=r"frame 17 of 'observation\.images\.side': image bytes missing"):
+        ds.images("side")

@@ -50,6 +50,11 @@ INTRINSICS_KEY = "nr3d.intrinsics"
 ACTION_KINDS_KEY = "nr3d.action_kinds"
 # Index columns every v3.0 data file carries besides the feature columns.
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+# Parquet row group of an image-dtype data file, in frames (as Hugging Face datasets writes image datasets): the
+# reader decodes one row group of one camera's PNG column at a time, so this bounds its memory while decoding.
+IMAGE_ROW_GROUP_ROWS = 100
+# rows per Arrow batch when streaming PNG cells for decoding
+PNG_BATCH_ROWS = 16
 
 
 def _vector_column(rows: np.ndarray) -> pa.Array:
@@ -498,7 +503,7 @@ class LeRobotWriter:
                 )
         path = self._tmp / DATA_PATH.format(chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(cols), path)
+        pq.write_table(pa.table(cols), path, row_group_size=None if self.video else IMAGE_ROW_GROUP_ROWS)
 
     def _features(self) -> dict[str, Any]:
         feats: dict[str, Any] = {}
@@ -602,8 +607,9 @@ class EpisodeInfo:
 class LeRobotDataset:
     """Reads a LeRobotDataset v3.0 directory (written here or by LeRobot), validating it on open.
 
-    Low-dimensional columns are loaded eagerly (arrays ordered by global frame index). Images are decoded once
-    per camera and size with OpenCV and cached as uint8 (N, H, W, 3) arrays: see :meth:`images`.
+    Low-dimensional columns are loaded eagerly (arrays ordered by global frame index); image columns (PNG bytes
+    in the data files) are not read until decoded. Images are decoded once per camera and size with OpenCV,
+    straight into a preallocated uint8 (N, H, W, 3) array, and cached: see :meth:`images`.
     """
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
@@ -779,14 +785,22 @@ class LeRobotDataset:
             raise DatasetError(
                 f"no data files under {str(self.root / 'data')!r}; expected {self.info.get('data_path', DATA_PATH)!r}"
             )
-        table = pa.concat_tables([pq.read_table(f) for f in data_files], promote_options="permissive")
         need = [ACTION_KEY, *INDEX_COLUMNS] + ([STATE_KEY] if s_dim else [])
-        missing = [k for k in need if k not in table.column_names]
-        if missing:
-            raise DatasetError(f"data files under {str(self.root / 'data')!r} lack columns {missing}")
+        # only the low-dimensional columns: PNG frames (dtype "image") stay on disk until decoded, see _decode
+        tables = [
+            pq.read_table(f, columns=[k for k in need if k in pq.read_schema(f).names]) for f in data_files
+        ]
+        for f, t in zip(data_files, tables, strict=True):
+            missing = [k for k in need if k not in t.column_names]
+            if missing:
+                raise DatasetError(f"data file {str(f)!r} lacks columns {missing}")
+        table = pa.concat_tables(tables, promote_options="permissive")
+        # each file's rows in file order -> their global rows (the index column, checked below to be 0..N-1)
+        self._data_files = [
+            (f, t.column("index").to_numpy()) for f, t in zip(data_files, tables, strict=True)
+        ]
         order = np.argsort(table.column("index").to_numpy(), kind="stable")
         table = table.take(pa.array(order))
-        self._table = table
         self.action = _column_to_matrix(table.column(ACTION_KEY), a_dim, ACTION_KEY)
         self.state = (
             _column_to_matrix(table.column(STATE_KEY), s_dim, STATE_KEY)
@@ -873,27 +887,12 @@ class LeRobotDataset:
             cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i])
 
         if self.features[key].get("dtype") == "image":
-            if key not in self._table.column_names:
-                raise DatasetError(f"data files lack the image column {key!r}")
-            for i, cell in enumerate(self._table.column(key).to_pylist()):
-                raw = cell.get("bytes") if isinstance(cell, dict) else None
-                img = None if raw is None else cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise DatasetError(f"frame {i} of {key!r}: image bytes missing or undecodable")
-                if img.shape[:2] != self.image_sizes[camera]:
-                    raise DatasetError(
-                        f"frame {i} of {key!r} (camera {camera!r}, in the data files under"
-                        f" {str(self.root / 'data')!r}) is {img.shape[0]}x{img.shape[1]} (HxW); meta/info.json"
-                        f" declares {self.image_sizes[camera][0]}x{self.image_sizes[camera][1]}"
-                    )
-                put(i, img)
+            self._decode_png(key, camera, put)
             return out
         tmpl = self.info.get("video_path") or VIDEO_PATH
         # video file -> {frame number in the file: global row}; each file is then decoded once, in order.
         wanted: dict[Path, dict[int, int]] = {}
-        spans: dict[
-            int, str
-        ] = {}  # episode -> what is wrong with its segment (a diagnosis, see _span_problem)
+        spans: dict[int, str] = {}  # episode -> what is wrong with its segment (see _span_problem)
         for ep, r in zip(self.episodes, self._episode_rows, strict=True):
             try:
                 path = self.root / tmpl.format(
@@ -974,6 +973,50 @@ class LeRobotDataset:
             f" {self.fps:g}, but the episode's length is {ep.length} frames; expected to_timestamp -"
             f" from_timestamp = length / fps = {ep.length / self.fps:.4f} s (the segment is {why})"
         )
+
+    def _decode_png(self, key: str, camera: str, put: Callable[[int, np.ndarray], None]) -> None:
+        """Decode the image column ``key`` (dtype "image": struct<bytes, path> cells of PNG/JPEG bytes), calling
+        ``put(global row, bgr)``. The column is streamed a few rows at a time (Arrow still reads one row group of
+        it at once), so the encoded frames are never all in memory; each frame's bytes are viewed, not copied."""
+        for path, rows in self._data_files:
+            # no pre-buffering: it would read the whole column chunk of every row group up front
+            pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+            if pf.metadata.num_rows != len(rows):
+                raise DatasetError(
+                    f"data file {str(path)!r} has {pf.metadata.num_rows} rows; it had {len(rows)} when the dataset"
+                    " was opened (changed on disk since?)"
+                )
+            if key not in pf.schema_arrow.names:
+                raise DatasetError(f"data file {str(path)!r} lacks the image column {key!r}")
+            col_type = pf.schema_arrow.field(key).type
+            if not (pa.types.is_struct(col_type) and col_type.get_field_index("bytes") >= 0):
+                raise DatasetError(
+                    f"data file {str(path)!r}: image column {key!r} is {col_type}; expected struct<bytes, path>"
+                    " cells (LeRobot / Hugging Face Image)"
+                )
+            j = 0  # row within the file
+            for batch in pf.iter_batches(batch_size=PNG_BATCH_ROWS, columns=[key], use_threads=False):
+                # flatten() folds the struct's own nulls into its fields
+                for cell in batch.column(0).flatten()[col_type.get_field_index("bytes")]:
+                    i = int(rows[j])
+                    j += 1
+                    buf = cell.as_buffer() if cell.is_valid else None
+                    img = (
+                        cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+                        if buf is not None and buf.size
+                        else None
+                    )
+                    if img is None:
+                        raise DatasetError(f"frame {i} of {key!r}: image bytes missing or undecodable")
+                    if img.shape[:2] != self.image_sizes[camera]:
+                        raise DatasetError(
+                            f"frame {i} of {key!r} (camera {camera!r}, in {str(path)!r}) is"
+                            f" {img.shape[0]}x{img.shape[1]} (HxW); meta/info.json declares"
+                            f" {self.image_sizes[camera][0]}x{self.image_sizes[camera][1]}"
+                        )
+                    put(i, img)
+            del pf
+            pa.default_memory_pool().release_unused()  # hand the file's read buffers back to the system
 
     @staticmethod
     def _read_video(
