@@ -18,6 +18,7 @@ import json
 import math
 import os
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -443,8 +444,15 @@ def train(
         train_eps, val_eps = split_episodes(ds.num_episodes, tcfg.val_fraction, tcfg.seed)
     if not val_eps:
         say(f"only {ds.num_episodes} episode(s): no held-out validation episodes")
+    h, w = pcfg.image_size
+    t_dec = time.perf_counter()
+    say(
+        f"decoding {ds.num_frames} frames x {len(pcfg.cameras)} camera(s) at {h}x{w}"
+        f" ({ds.num_frames * len(pcfg.cameras) * h * w * 3 / 2**20:.0f} MiB, held once for training and validation)"
+    )
     train_data = BCDataset(ds, pcfg, intr, train_eps, augment=augment, seed=tcfg.seed + rank)
     val_data = BCDataset(ds, pcfg, intr, val_eps) if val_eps else None
+    say(f"decoded in {time.perf_counter() - t_dec:.1f} s")
 
     if loaded is not None:
         policy = loaded.policy
