@@ -36,12 +36,12 @@ from nr3d_serve.protocol import (
     loads_json,
 )
 from nr3d_serve.runtime import decode_image
-from nr3d_serve.spec import ActionChunk, Observation
+from nr3d_serve.spec import RESERVED_CAMERA_NAMES, ActionChunk, Observation
 
 if TYPE_CHECKING:
     from nr3d_serve.app import Service
 
-RESERVED_PARTS = ("state", "intrinsics", "seq")
+RESERVED_PARTS = RESERVED_CAMERA_NAMES  # the non-camera parts of a multipart request
 BINARY_TYPES = ("application/octet-stream", "application/x-nr3d")
 
 

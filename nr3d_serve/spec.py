@@ -30,6 +30,10 @@ KOCH_JOINTS: tuple[str, ...] = (
 )
 
 
+# the other part names of a multipart POST /v1/act: a camera with one of them could not be sent
+RESERVED_CAMERA_NAMES = ("state", "intrinsics", "seq")
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     """One camera the policy reads: its name and the image size the model expects (pixels)."""
@@ -68,6 +72,12 @@ class PolicySpec:
         for c in self.cameras:
             if not c.name or not isinstance(c.height, int) or not isinstance(c.width, int):
                 raise ConfigError(f"policy spec: bad camera entry {c!r}")
+            if c.name in RESERVED_CAMERA_NAMES:
+                raise ConfigError(
+                    f"policy spec: camera name {c.name!r} is reserved: POST /v1/act takes one multipart part per"
+                    f" camera beside parts named {list(RESERVED_CAMERA_NAMES)}; rename the camera (its dataset"
+                    " feature observation.images.<name>)"
+                )
             if c.height <= 0 or c.width <= 0:
                 raise ConfigError(
                     f"policy spec: camera {c.name!r} has non-positive size {c.height}x{c.width}"

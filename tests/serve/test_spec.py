@@ -50,6 +50,9 @@ def test_spec_json_round_trip_keeps_every_field() -> None:
         ({"chunk_size": 0}, "chunk_size"),
         ({"fps": float("nan")}, "fps"),
         ({"head": "mlp"}, "'mlp'"),
+        # a multipart /v1/act could not carry a camera called like one of its other parts
+        ({"cameras": (CameraSpec("state", 8, 8),)}, "camera name 'state' is reserved"),
+        ({"cameras": (CameraSpec("a", 8, 8), CameraSpec("seq", 8, 8))}, "camera name 'seq' is reserved"),
     ],
 )
 def test_invalid_spec_is_refused_with_the_bad_value(kw: dict, needle: str) -> None:
