@@ -720,8 +720,14 @@ def pair_cells(
     return f"{fmt(f)} | {fmt(b)} | {diff} | {vls} |"
 
 
-def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
-    """The same comparison from a second run tree trained for more steps (``--longer ROOT``)."""
+def longer_section(
+    root: Path,
+    longer: Path,
+    results2: dict[tuple[str, str], dict[str, Any]],
+    longer_seeds: Sequence[Path] = (),
+) -> list[str]:
+    """The same comparison from a second run tree trained for more steps (``--longer ROOT``), and from trees
+    trained as long with other seeds (``<longer>_seed*`` records beside it)."""
     tasks = [t for t in TASKS if (t, "fused") in results2 or (t, "2d") in results2]
     lines = [
         "## Longer training",
@@ -732,6 +738,7 @@ def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dic
         "| task | steps | NoReal3D fp32 | 2D only fp32 | fused − 2D | validation loss fused / 2D |",
         "|---|---|---|---|---|---|",
     ]
+    seeded = {tree: load_results(tree) for tree in longer_seeds}
     for t in tasks:
         steps = trained_steps(longer, t, "fused") or trained_steps(longer, t, "2d")
         lines.append(f"| {t} | {steps} | {pair_cells(results2, longer, t, ('fused', '2d'))}")
@@ -742,9 +749,36 @@ def longer_section(root: Path, longer: Path, results2: dict[tuple[str, str], dic
         lines.append(
             f"| **mean** ({len(complete)} task{'s' if len(complete) > 1 else ''}) | | **{mf:.2f}** | **{mb:.2f}** | **{mf - mb:+.2f}** | |"
         )
+    # the same steps with other training seeds (``<longer>_seed*`` trees), and every seed's episodes pooled
+    for t in complete:
+        pairs = [(train_seed(longer, t), results2[(t, "fused")], results2[(t, "2d")])]
+        for tree, res in seeded.items():
+            if (t, "fused") in res and (t, "2d") in res:
+                seed = train_seed(tree, t)
+                steps = trained_steps(tree, t, "fused") or trained_steps(tree, t, "2d")
+                lines.append(
+                    f"| {t}, training seed {seed} | {steps} | {pair_cells(res, tree, t, ('fused', '2d'))}"
+                )
+                pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
+        if len(pairs) > 1:
+            f, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+            seeds = ", ".join(str(x[0]) for x in pairs)
+            lines.append(
+                f"| {t}, **pooled** (seeds {seeds}) | | {fmt(f)} | {fmt(b)} |"
+                f" {f['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(f, b):.1f}) | |"
+            )
     lines += int8_lines(results2, tasks)
     entries = Log(longer).entries
-    return [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
+    out = [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
+    for tree in longer_seeds:
+        if seeded[tree]:
+            out += [*stage_table(Log(tree).entries), "", *command_block(Log(tree).entries), ""]
+    return out
+
+
+def train_seed(tree: Path, task: str) -> int:
+    """The training seed a tree's fused config of ``task`` used."""
+    return int(json.loads((tree / "configs" / f"{task}_fused.json").read_text())["train"]["seed"])
 
 
 def int8_lines(results: dict[tuple[str, str], dict[str, Any]], tasks: Sequence[str]) -> list[str]:
@@ -977,7 +1011,8 @@ def report(
             )
         lines.append("")
     if results2:
-        lines += longer_section(root, longer, results2)
+        assert longer is not None
+        lines += longer_section(root, longer, results2, sorted(longer.parent.glob(f"{longer.name}_seed*")))
     lines += seeds_section(root, seed_trees)
     trees = [(root, f"{tree_steps(root) or recipe.steps} steps")]
     if longer is not None:
