@@ -178,7 +178,7 @@ class SafetyConfig:
                 f" (default {DEFAULT_CAN_TIMEOUT_S})"
             )
         _positive("safety", "can_timeout_s", to)
-        if not 1 <= round(to / mit.CAN_TIMEOUT_UNIT_S) <= mit.UINT32_MAX:
+        if to > mit.UINT32_MAX * mit.CAN_TIMEOUT_UNIT_S or round(to / mit.CAN_TIMEOUT_UNIT_S) < 1:
             raise SafetyError(
                 f"safety: can_timeout_s={to!r} is invalid: expected {mit.CAN_TIMEOUT_UNIT_S:g} s to"
                 f" {mit.UINT32_MAX * mit.CAN_TIMEOUT_UNIT_S:g} s (RID 9 counts 50 µs units in a uint32)"
@@ -245,12 +245,17 @@ class BridgeConfig:
                 _positive("bridge", k, getattr(self, k))
             except SafetyError as e:
                 raise ConfigError(str(e)) from None
-        shortest = MIN_CAN_TIMEOUT_PERIODS / self.control_hz
-        if self.safety.can_timeout_s < shortest * (1 - 1e-9):
+        # a healthy bridge's longest gap between two commands to a motor: a late tick (a period) after one in
+        # which some motor stayed silent and the bridge waited the whole reply timeout (a period + it)
+        to, periods = self.safety.can_timeout_s, MIN_CAN_TIMEOUT_PERIODS / self.control_hz
+        gap = 2 / self.control_hz + self.reply_timeout_s
+        if to < periods * (1 - 1e-9) or to <= gap:
             raise SafetyError(
-                f"bridge: can_timeout_s={self.safety.can_timeout_s!r} is too short for control_hz="
-                f"{self.control_hz!r}: expected at least {MIN_CAN_TIMEOUT_PERIODS} control periods"
-                f" ({shortest:.4g} s), or the motors would turn their torque off between two healthy ticks"
+                f"bridge: can_timeout_s={to!r} is too short for control_hz={self.control_hz!r} and"
+                f" reply_timeout_s={self.reply_timeout_s!r}: expected at least {MIN_CAN_TIMEOUT_PERIODS} control"
+                f" periods ({periods:.4g} s) and more than two periods plus the reply timeout ({gap:.4g} s), or"
+                " the motors would turn their torque off between two healthy ticks (one in which a motor missed"
+                " its reply, which max_missed_replies tolerates)"
             )
         if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int) or self.bitrate <= 0:
             raise ConfigError(f"bridge: bitrate={self.bitrate!r} must be a positive integer (bit/s)")
@@ -420,8 +425,8 @@ def koch_bridge_config(**overrides: Any) -> BridgeConfig:
     cfg = bridge_config_from_dict({})
     safety_kw = {k: overrides.pop(k) for k in list(overrides) if k in _SAFETY_KEYS or k == "joint_limits"}
     # one replace with the top-level fields, so can_timeout_s is checked against the new control_hz
-    if safety_kw:
-        overrides["safety"] = dataclasses.replace(cfg.safety, **safety_kw)
+    if safety_kw:  # on top of an explicit safety= override, if one is given, else the defaults
+        overrides["safety"] = dataclasses.replace(overrides.get("safety", cfg.safety), **safety_kw)
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
 
 

@@ -169,19 +169,25 @@ class SimRobot(_BridgeRobot):
         channel = cfg.channel or f"nr3d-sim-{os.getpid()}-{next(_CHANNELS)}"
         self._motor_bus = can.Bus(interface="virtual", channel=channel)
         self._bridge_bus = can.Bus(interface="virtual", channel=channel)
+        # the checks first: a refused config must leave no bus or notifier thread behind
+        overrides = {"can_timeout_s": cfg.can_timeout_s, **dict(cfg.bridge_overrides)}
+        try:
+            self.bridge_config = koch_bridge_config(interface="virtual", channel=channel, **overrides)
+            joints = joint_names(spec.action_names)  # LeRobot names: "<joint>.pos"
+            if joints != self.bridge_config.names:
+                raise ConfigError(
+                    f"the policy's actions {list(spec.action_names)} are not the arm's joints"
+                    f" {list(self.bridge_config.names)} (in order)"
+                )
+        except Exception:
+            self._motor_bus.shutdown()
+            self._bridge_bus.shutdown()
+            raise
         self.bank = SimMotorBank(
             self._motor_bus, koch_sim_motor_configs(cfg.can_timeout_s), clock=self.sim.clock
         )
         self.sim.torque_source = self.bank
         self.bank.start()
-        overrides = {"can_timeout_s": cfg.can_timeout_s, **dict(cfg.bridge_overrides)}
-        self.bridge_config = koch_bridge_config(interface="virtual", channel=channel, **overrides)
-        joints = joint_names(spec.action_names)  # LeRobot names: "<joint>.pos"
-        if joints != self.bridge_config.names:
-            raise ConfigError(
-                f"the policy's actions {list(spec.action_names)} are not the arm's joints"
-                f" {list(self.bridge_config.names)} (in order)"
-            )
         self.bridge = Bridge(self._bridge_bus, self.bridge_config)
         self.runner = RealtimeRunner(self.sim)
         # An EGL context is current in one thread at a time: every GL call (renderer creation, renders, close)

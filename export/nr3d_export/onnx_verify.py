@@ -9,7 +9,8 @@ except where torch's p lies within ``tol`` of 0.5.
 The bound is ``tol`` in robot units for a dimension whose normalisation scale (``action_scale``: the std for ACT,
 half the range for diffusion) is at most 1, and ``tol`` x that scale above it (``parity_scale``). The graph's
 rounding is relative to that scale (a = a_norm x scale + offset), so a dataset in degrees (std ~30-100) or
-encoder ticks would fail a fixed 1e-4 with a correct export, while radians (std < 1) keep the plain 1e-4.
+encoder ticks would fail a fixed 1e-4 with a correct export, while dims with a scale <= 1 (ACT on radians)
+keep the plain 1e-4.
 
 Diffusion heads: the DDIM sampler's first step estimates x_0 = (x_T - sqrt(1 - ab_T) eps) / sqrt(ab_T) with
 ab_T = 2.4e-7 at the squared-cosine schedule's last training step, so on every entry whose estimate is not clipped

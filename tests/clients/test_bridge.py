@@ -6,6 +6,7 @@ through real python-can virtual buses and the bank's Notifier thread.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -63,8 +64,10 @@ class Arm:
         self.qd = np.zeros(6)
         self.physics(0.002)
         # Replies normally take well under 1 ms; the generous wait only matters on a loaded CI machine, where a
-        # late reply must not look like a silent motor (collect returns as soon as all six have answered).
-        overrides.setdefault("reply_timeout_s", 0.2)
+        # late reply must not look like a silent motor (collect returns as soon as all six have answered). It
+        # stays below what the CAN timeout allows (more than two periods plus the reply timeout).
+        can_timeout = overrides.get("can_timeout_s", 0.2)
+        overrides.setdefault("reply_timeout_s", min(0.2, can_timeout - 2 / 30 - 0.01))
         self.cfg = koch_bridge_config(interface="virtual", channel=ch, **overrides)
         self.bridge = Bridge(self.buses[1], self.cfg, clock=self.clock)
 
@@ -346,20 +349,20 @@ def test_a_motor_that_keeps_another_timeout_is_named_and_nothing_is_enabled():
 def test_a_dead_bridge_leaves_the_motors_to_turn_their_torque_off_within_the_configured_timeout():
     """The bridge process dies (kill -9, adapter unplugged): no release, no more ticks. The motors' own timeout,
     written by the bridge, turns their torque off; with the 5 s of their flash they would have held on."""
-    a = Arm(power_on_timeout_s=5.0, can_timeout_s=0.1)
+    a = Arm(power_on_timeout_s=5.0, can_timeout_s=0.15)
     try:
         a.bridge.start()
-        for _ in range(30):  # 1 s of healthy ticks at 30 Hz: the 0.1 s timeout never trips
+        for _ in range(30):  # 1 s of healthy ticks at 30 Hz: the 0.15 s timeout never trips
             a.bridge.set_target(Q0 + 0.2, stamp_s=a.t)
             st = a.cycle()
         assert st.mode == "tracking" and _statuses(a) == [mit.STATUS_ENABLED] * 6
         pushed = a.q + 0.1  # the arm pushed off its hold point: an energised motor pushes back
         assert np.all(np.abs(a.bank.torques(pushed, a.qd)) > 0.1)
         last_command = a.t  # the last tick's commands arrived now (sim time stands still during a tick)
-        a.physics(0.08)  # the bridge is dead from here on: nothing but physics
+        a.physics(0.13)  # the bridge is dead from here on: nothing but physics
         assert _statuses(a) == [mit.STATUS_ENABLED] * 6  # not before the configured timeout
         a.physics(0.03)
-        assert a.t - last_command < 0.1 + 0.02
+        assert a.t - last_command < 0.15 + 0.02
         assert _statuses(a) == [mit.STATUS_COMM_LOST] * 6
         np.testing.assert_array_equal(a.bank.torques(pushed, a.qd), 0.0)  # torque off: limp
     finally:
@@ -378,12 +381,29 @@ def test_a_dead_bridge_leaves_the_motors_to_turn_their_torque_off_within_the_con
         ("0.2", r"can_timeout_s='0\.2' is invalid"),
         (214749.0, r"can_timeout_s=214749\.0 is invalid: expected 5e-05 s to 214748 s \(RID 9 counts 50 µs"),
         (1e-5, r"can_timeout_s=1e-05 is invalid: expected 5e-05 s to 214748 s"),  # rounds to 0 units
-        (0.05, r"can_timeout_s=0\.05 is too short for control_hz=30\.0: expected at least 3 control periods"),
+        (
+            0.05,
+            r"can_timeout_s=0\.05 is too short for control_hz=30\.0 and reply_timeout_s=0\.02: expected at least 3",
+        ),
     ],
 )
 def test_invalid_can_timeouts_are_refused_with_the_value_quoted(value, match):
     with pytest.raises(SafetyError, match=match):
         koch_bridge_config(can_timeout_s=value)
+
+
+def test_safety_keywords_apply_on_top_of_an_explicit_safety_section():
+    """koch_bridge_config(safety=custom, can_timeout_s=...) (what SimRobot passes) kept the keyword and dropped
+    every custom limit."""
+    base = koch_bridge_config()
+    custom = dataclasses.replace(base.safety, max_step=0.01, watchdog_disable_s=30.0)
+    cfg = koch_bridge_config(safety=custom, can_timeout_s=0.5)
+    assert (cfg.safety.max_step, cfg.safety.watchdog_disable_s, cfg.safety.can_timeout_s) == (0.01, 30.0, 0.5)
+
+
+def test_a_huge_can_timeout_is_a_clear_error_not_an_overflow():
+    with pytest.raises(SafetyError, match=r"can_timeout_s=1e\+308 is invalid: expected 5e-05 s to 214748 s"):
+        koch_bridge_config(can_timeout_s=1e308)
 
 
 def test_can_timeout_defaults_on_and_is_checked_against_the_control_rate(tmp_path):
@@ -392,12 +412,17 @@ def test_can_timeout_defaults_on_and_is_checked_against_the_control_rate(tmp_pat
     assert koch_bridge_config(can_timeout_s=0.1).safety.can_timeout_s == 0.1  # exactly 3 periods: accepted
     assert koch_bridge_config(can_timeout_s=214748.0).safety.can_timeout_s == 214748.0  # fits the uint32
     # a faster bridge may use a shorter timeout; a slower one needs a longer one (the default is too short)
-    assert koch_bridge_config(control_hz=120, can_timeout_s=0.025).safety.can_timeout_s == 0.025
+    assert koch_bridge_config(control_hz=120, can_timeout_s=0.04).safety.can_timeout_s == 0.04
+    # ... but more than a late tick after one that waited out a lost reply: 2 periods + reply_timeout_s
     with pytest.raises(
-        SafetyError, match=r"can_timeout_s=0\.02 is too short for control_hz=120: .*\(0\.025 s\)"
+        SafetyError,
+        match=r"can_timeout_s=0\.03 is too short for control_hz=120 and reply_timeout_s=0\.02: .*\(0\.025 s\)"
+        r" and more than two periods plus the reply timeout \(0\.03667 s\)",
     ):
-        koch_bridge_config(control_hz=120, can_timeout_s=0.02)
-    with pytest.raises(SafetyError, match=r"can_timeout_s=0\.2 is too short for control_hz=10: .*\(0\.3 s\)"):
+        koch_bridge_config(control_hz=120, can_timeout_s=0.03)
+    with pytest.raises(SafetyError, match=r"plus the reply timeout \(0\.1167 s\)"):
+        koch_bridge_config(can_timeout_s=0.1, reply_timeout_s=0.05)  # 3 periods, but a lost reply trips it
+    with pytest.raises(SafetyError, match=r"can_timeout_s=0\.2 is too short for control_hz=10 .*\(0\.3 s\)"):
         koch_bridge_config(control_hz=10)
     assert koch_bridge_config(control_hz=10, can_timeout_s=0.3).control_hz == 10
     toml = tmp_path / "arm.json"

@@ -309,3 +309,16 @@ def test_nr3d_camera_refuses_a_source_count_that_does_not_match_the_policy(servi
     err = capsys.readouterr().err
     assert rc == 2
     assert "['front', 'side']" in err and "got 1" in err
+
+
+def test_a_refused_sim_robot_config_leaves_no_bus_thread_behind(session):
+    """A bridge config the checks refuse (5 Hz is too slow for the 0.5 s CAN timeout) raises before the
+    simulated motors start: no notifier thread or virtual bus is left running."""
+    from nr3d_serve.errors import SafetyError
+
+    spec = ZenohPolicy(session, "sim0", timeout=2.0).spec
+    before = {t.ident for t in threading.enumerate()}
+    with pytest.raises(SafetyError, match="too short for control_hz=5"):
+        SimRobot(spec, SimRobotConfig(task="touch_cube", bridge_overrides={"control_hz": 5}))
+    left = [t.name for t in threading.enumerate() if t.ident not in before and t.is_alive()]
+    assert not [n for n in left if "Notifier" in n], left

@@ -246,6 +246,29 @@ def test_a_state_reply_is_never_taken_for_a_register_reply():
     assert not mit.is_register_reply(state, 0x3, mit.OP_READ, mit.RID_CAN_TIMEOUT)
 
 
+def test_a_late_register_echo_is_not_read_as_the_motors_state():
+    """An echo that arrives after its write was retried lands in the next collect(): parsed as a Damiao state
+    reply it reads as a disabled motor at -12.5 rad moving at -28 rad/s (a false fault)."""
+    host = can.Bus(interface="virtual", channel="mit-late-echo", ignore_config=True)
+    motor_side = can.Bus(interface="virtual", channel="mit-late-echo", ignore_config=True)
+    try:
+        mb = MotorBus(host, [MotorSpec("a", 1, 0x11)])
+        echo = mit.pack_register_reply(1, mit.OP_WRITE, mit.RID_CAN_TIMEOUT, 4000)
+        as_state = mit.unpack_damiao_reply(echo, LIM)  # what it would have been taken for
+        assert as_state.status == mit.STATUS_DISABLED and as_state.p < -12.4 and as_state.v < -27
+        state = mit.pack_damiao_reply(mit.MotorReply(1, mit.STATUS_ENABLED, 0.5, 0.0, 0.0), LIM)
+        for data in (echo, state):
+            motor_side.send(can.Message(arbitration_id=0x11, data=data, is_extended_id=False))
+        fb = mb.collect(["a"], 0.5)
+        assert fb["a"].status == mit.STATUS_ENABLED and abs(fb["a"].position - 0.5) < 1e-3
+        assert mb.bad_replies == 0
+        motor_side.send(can.Message(arbitration_id=0x11, data=echo, is_extended_id=False))
+        assert mb.collect(["a"], 0.05) == {}  # an echo alone is no answer
+    finally:
+        host.shutdown()
+        motor_side.shutdown()
+
+
 def test_motor_bus_register_writes_wait_for_each_motors_own_echo():
     host = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)
     motor_side = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)

@@ -533,3 +533,15 @@ def test_image_frames_land_on_their_index_rows_across_files_and_row_groups(tmp_p
     np.testing.assert_array_equal(ds.images("front"), written["front"])
     with pytest.raises(DatasetError, match=r"frame 17 of 'observation\.images\.side': image bytes missing"):
         ds.images("side")
+
+
+def test_decoded_frames_are_read_only_because_they_are_shared(tmp_path):
+    """The trainer's datasets view the reader's cache: a caller writing into a frame would change them."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    ds = LeRobotDataset(root)
+    frames = ds.images("front")
+    with pytest.raises(ValueError, match="read-only"):
+        frames[0, 0, 0] = 0
+    copy = frames.copy()
+    copy[0, 0, 0] = 0  # a copy is the caller's own
+    assert ds.images("front") is frames

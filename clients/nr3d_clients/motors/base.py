@@ -83,6 +83,17 @@ class MotorFeedback:
         return mit.status_name(self.status)
 
 
+def _is_any_register_reply(data: bytes, can_id: int) -> bool:
+    """An 8-byte [id_lo, id_hi, 0x33 | 0x55, rid, value] register answer of motor ``can_id``. A Damiao state reply
+    never looks like it: that would need the motor disabled, id < 16 and a position within 0.1 rad of -P_MAX."""
+    return (
+        len(data) == 8
+        and data[0] == can_id & 0xFF
+        and data[1] == can_id >> 8
+        and data[2] in (mit.OP_READ, mit.OP_WRITE)
+    )
+
+
 class MotorProtocol(ABC):
     """How one family of MIT-mode motors frames its messages. Commands go on ``spec.can_id``."""
 
@@ -277,9 +288,14 @@ class MotorBus:
         candidates = self._by_master.get(msg.arbitration_id)
         if not candidates:
             return None
+        data = bytes(msg.data)
         for spec in candidates:
+            # a late register echo (e.g. of a retried RID 9 write) is not state: parsed as a state reply it
+            # would read as disabled at -12.5 rad and -28 rad/s
+            if get_protocol(spec.protocol).has_registers and _is_any_register_reply(data, spec.can_id):
+                return None
             try:
-                reply = get_protocol(spec.protocol).parse_reply(spec, bytes(msg.data))
+                reply = get_protocol(spec.protocol).parse_reply(spec, data)
             except ProtocolError as e:
                 self.bad_replies += 1
                 self.last_bad_reply = f"id {msg.arbitration_id:#x}: {e}"

@@ -115,9 +115,15 @@ class CanDrive:
             sim.torque_source = bank
             bank.start()
             # Lockstep: physics waits for the bridge, so waiting longer for replies costs nothing when they come
-            # at once and keeps a busy machine's scheduling delays from counting as silent motors.
+            # at once and keeps a busy machine's scheduling delays from counting as silent motors. The motors'
+            # CAN timeout runs on sim time, which stands still during those waits: it only has to exceed the
+            # wall-time bound the config checks (two periods plus the reply timeout), and never trips here.
             cfg = koch_bridge_config(
-                interface="virtual", channel=channel, reply_timeout_s=0.25, start_timeout_s=1.0
+                interface="virtual",
+                channel=channel,
+                reply_timeout_s=0.25,
+                start_timeout_s=1.0,
+                can_timeout_s=0.5,
             )
             self.bridge = Bridge(self._buses[1], cfg, clock=sim.clock)
         except BaseException:  # nothing half-built stays behind: the motor thread stops, the buses close

@@ -754,7 +754,8 @@ class LeRobotDataset:
         }
 
     def images(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
-        """All frames of ``camera`` as uint8 (N, H, W, 3) RGB, resized to ``size`` (H, W) if given; cached."""
+        """All frames of ``camera`` as uint8 (N, H, W, 3) RGB, resized to ``size`` (H, W) if given; cached and
+        read-only (shared by every caller: copy before editing)."""
         if camera not in self.cameras:
             raise DatasetError(f"camera {camera!r} is not in this dataset; it has {list(self.cameras)}")
         size = (
@@ -762,7 +763,11 @@ class LeRobotDataset:
         )
         key = (camera, size)
         if key not in self._image_cache:
-            self._image_cache[key] = self._decode(camera, size)
+            arr = self._decode(camera, size)
+            # read-only: the cache is shared (the trainer's datasets view it), so a caller writing into a frame
+            # would change every later reader's data; copy before editing
+            arr.setflags(write=False)
+            self._image_cache[key] = arr
         return self._image_cache[key]
 
     def depth(self, camera: str) -> np.ndarray:

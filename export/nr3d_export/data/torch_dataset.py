@@ -13,6 +13,7 @@ arrays, and forked DataLoader workers share them copy-on-write (nothing writes t
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator, Sequence
 
 import cv2
@@ -67,7 +68,9 @@ def shared_images(
 ) -> tuple[torch.Tensor, ...]:
     """The reader's decoded frames of ``cameras`` at ``size`` (H, W), one uint8 (N, H, W, 3) tensor per camera
     that views its cached array (no copy): every caller with the same reader shares one buffer per camera."""
-    return tuple(torch.from_numpy(ds.images(c, size)) for c in cameras)
+    with warnings.catch_warnings():  # the cache is read-only; nothing here writes into these tensors
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        return tuple(torch.from_numpy(ds.images(c, size)) for c in cameras)
 
 
 class BCDataset(Dataset):
