@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import can
 import pytest
@@ -148,10 +150,20 @@ def test_protocol_registry_is_explicit_and_motor_specs_validate():
         mit.MitLimits(t_max=-1)
 
 
-def test_motor_bus_routes_replies_by_master_id_and_damiao_id_nibble():
-    host = can.Bus(interface="virtual", channel="mit-routing", ignore_config=True)
-    motor_side = can.Bus(interface="virtual", channel="mit-routing", ignore_config=True)
+@contextlib.contextmanager
+def _bus_pair(channel: str) -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    """The host's bus and the motors' side of one virtual CAN channel."""
+    host = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    motor_side = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     try:
+        yield host, motor_side
+    finally:
+        host.shutdown()
+        motor_side.shutdown()
+
+
+def test_motor_bus_routes_replies_by_master_id_and_damiao_id_nibble():
+    with _bus_pair("mit-routing") as (host, motor_side):
         # Two Damiao motors sharing master id 0 (told apart by the id nibble) and one CubeMars motor.
         mb = MotorBus(
             host,
@@ -174,9 +186,6 @@ def test_motor_bus_routes_replies_by_master_id_and_damiao_id_nibble():
         assert fb["b"].status == mit.STATUS_ENABLED and fb["b"].position == pytest.approx(1.0, abs=1e-3)
         assert fb["c"].status is None and fb["c"].position == pytest.approx(-12.5)
         assert mb.bad_replies == 1 and "at least 6 bytes" in mb.last_bad_reply
-    finally:
-        host.shutdown()
-        motor_side.shutdown()
 
 
 @settings(max_examples=300, deadline=None)
@@ -249,9 +258,7 @@ def test_a_state_reply_is_never_taken_for_a_register_reply():
 def test_a_late_register_echo_is_not_read_as_the_motors_state():
     """An echo that arrives after its write was retried lands in the next collect(): parsed as a Damiao state
     reply it reads as a disabled motor at -12.5 rad moving at -28 rad/s (a false fault)."""
-    host = can.Bus(interface="virtual", channel="mit-late-echo", ignore_config=True)
-    motor_side = can.Bus(interface="virtual", channel="mit-late-echo", ignore_config=True)
-    try:
+    with _bus_pair("mit-late-echo") as (host, motor_side):
         mb = MotorBus(host, [MotorSpec("a", 1, 0x11)])
         echo = mit.pack_register_reply(1, mit.OP_WRITE, mit.RID_CAN_TIMEOUT, 4000)
         as_state = mit.unpack_damiao_reply(echo, LIM)  # what it would have been taken for
@@ -264,15 +271,10 @@ def test_a_late_register_echo_is_not_read_as_the_motors_state():
         assert mb.bad_replies == 0
         motor_side.send(can.Message(arbitration_id=0x11, data=echo, is_extended_id=False))
         assert mb.collect(["a"], 0.05) == {}  # an echo alone is no answer
-    finally:
-        host.shutdown()
-        motor_side.shutdown()
 
 
 def test_motor_bus_register_writes_wait_for_each_motors_own_echo():
-    host = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)
-    motor_side = can.Bus(interface="virtual", channel="mit-registers", ignore_config=True)
-    try:
+    with _bus_pair("mit-registers") as (host, motor_side):
         # Two Damiao motors sharing master id 0 (their register replies are told apart by id_lo), one CubeMars.
         mb = MotorBus(
             host,
@@ -298,6 +300,3 @@ def test_motor_bus_register_writes_wait_for_each_motors_own_echo():
         assert mb.read_registers(mit.RID_CAN_TIMEOUT, ["a"], 0.05) == {}  # nobody answers: absent, no raise
         with pytest.raises(ConfigError, match=r"'c' \(protocol cubemars\) has no register access"):
             mb.write_registers(mit.RID_CAN_TIMEOUT, {"c": 4000}, 0.05)
-    finally:
-        host.shutdown()
-        motor_side.shutdown()
