@@ -40,7 +40,7 @@ def dataset_observations(
     k_all = ds.intrinsics
     images, intr = [], []
     for c in spec.camera_names:
-        images.append(ds.images(c, (h, w))[idx])  # (n, H, W, 3)
+        images.append(ds.frames_at(c, idx, (h, w)))  # (n, H, W, 3): only those frames are decoded
         sh, sw = ds.image_sizes[c]
         k = k_all[c] if k_all is not None else intrinsics_from_fov(sh, sw, fov_deg or DEFAULT_FOV_DEG)
         intr.append(np.broadcast_to(scale_intrinsics(k, w / sw, h / sh), (len(idx), 3, 3)))

@@ -545,3 +545,20 @@ def test_decoded_frames_are_read_only_because_they_are_shared(tmp_path):
     copy = frames.copy()
     copy[0, 0, 0] = 0  # a copy is the caller's own
     assert ds.images("front") is frames
+
+
+@pytest.mark.parametrize("video", [True, False])
+def test_frames_at_decodes_only_the_rows_asked_for(tmp_path, video):
+    """The exporter's parity and calibration samples: a few frames of a dataset, without decoding and holding
+    every frame at the model's size."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=7, image_size=(24, 32), video=video)
+    rows = [20, 3, 3, 11, 0]  # any order, a row twice, rows from every episode (and video file position)
+    fresh = LeRobotDataset(root)
+    got = fresh.frames_at("front", rows, (12, 16))
+    assert fresh._image_cache == {}  # nothing decoded in full, nothing kept
+    ref = LeRobotDataset(root)
+    np.testing.assert_array_equal(got, ref.images("front", (12, 16))[rows])
+    np.testing.assert_array_equal(fresh.frames_at("side", [5]), ref.images("side")[[5]])
+    assert fresh.frames_at("front", []).shape == (0, 24, 32, 3)
+    with pytest.raises(DatasetError, match=r"frames \[21\] are out of range \[0, 21\)"):
+        fresh.frames_at("front", [2, 21])

@@ -770,6 +770,25 @@ class LeRobotDataset:
             self._image_cache[key] = arr
         return self._image_cache[key]
 
+    def frames_at(self, camera: str, rows: Sequence[int], size: tuple[int, int] | None = None) -> np.ndarray:
+        """Frames ``rows`` (global indices, any order) of ``camera`` as uint8 (len(rows), H, W, 3) RGB, resized to
+        ``size`` if given. Decodes only what it needs, without caching: for a few frames of a large dataset (the
+        exporter's parity and calibration samples), where :meth:`images` would decode and hold every frame."""
+        if camera not in self.cameras:
+            raise DatasetError(f"camera {camera!r} is not in this dataset; it has {list(self.cameras)}")
+        idx = [int(r) for r in rows]
+        bad = [r for r in idx if not 0 <= r < self.num_frames]
+        if bad:
+            raise DatasetError(f"frames {bad[:5]} are out of range [0, {self.num_frames})")
+        if not idx:
+            h, w = size or self.image_sizes[camera]
+            return np.empty((0, h, w, 3), np.uint8)
+        size = None if size is None else (int(size[0]), int(size[1]))
+        cached = self._image_cache.get((camera, None if size == self.image_sizes[camera] else size))
+        if cached is not None:
+            return cached[idx]
+        return self._decode(camera, size, idx)
+
     def depth(self, camera: str) -> np.ndarray:
         """Ground-truth depth (metres) of ``camera`` as float32 (N, H, W), when the dataset recorded it."""
         if camera not in self.depth_cameras:
@@ -880,19 +899,28 @@ class LeRobotDataset:
                 raise DatasetError(f"episode metadata lacks columns {missing}")
         return sorted(rows, key=lambda r: int(r["episode_index"]))
 
-    def _decode(self, camera: str, size: tuple[int, int] | None) -> np.ndarray:
+    def _decode(
+        self, camera: str, size: tuple[int, int] | None, rows: Sequence[int] | None = None
+    ) -> np.ndarray:
+        """Every frame of ``camera`` (N, H, W, 3) RGB, or only the global ``rows`` (in their order)."""
         key = self.camera_keys[self.cameras.index(camera)]
         h, w = size or self.image_sizes[camera]
-        out = np.empty((self.num_frames, h, w, 3), dtype=np.uint8)
+        # global row -> where it goes in ``out``; None: every row, in order
+        asked = None if rows is None else [int(r) for r in rows]  # ("rows" is reused below for a file's rows)
+        slot = None if asked is None else {r: j for j, r in enumerate(asked)}
+        out = np.empty((self.num_frames if asked is None else len(asked), h, w, 3), dtype=np.uint8)
 
         def put(i: int, bgr: np.ndarray) -> None:
             if bgr.shape[:2] != (h, w):
                 # INTER_AREA averages when shrinking (no aliasing); trainer and service resize the same way.
                 bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
-            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i])
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[i if slot is None else slot[i]])
 
         if self.features[key].get("dtype") == "image":
-            self._decode_png(key, camera, put)
+            self._decode_png(key, camera, put, slot)
+            if asked is not None and len(slot) != len(asked):  # a row asked twice
+                for j, r in enumerate(asked):
+                    out[j] = out[slot[r]]
             return out
         tmpl = self.info.get("video_path") or VIDEO_PATH
         # video file -> {frame number in the file: global row}; each file is then decoded once, in order.
@@ -934,17 +962,26 @@ class LeRobotDataset:
                     f" frames of its own (from_timestamp * fps, fps {self.fps:g})"
                 )
             rows.update({start + j: ep.from_index + j for j in range(ep.length)})
-        for path, rows in wanted.items():
+        for path, in_file in wanted.items():
+            needed = max(in_file) + 1  # frames the metadata says the file has
+            if slot is not None:  # only the asked rows: skip the rest, stop after the last one
+                in_file = {k: i for k, i in in_file.items() if i in slot}
+                if not in_file:
+                    continue
             n = self._read_video(
                 path,
-                lambda k, bgr, rows=rows: put(rows[k], bgr) if k in rows else None,
+                lambda k, bgr, m=in_file: put(m[k], bgr) if k in m else None,
                 (camera, self.image_sizes[camera]),
+                frames=None if slot is None else set(in_file),
             )
-            if n <= max(rows):
+            if n <= max(in_file) or (slot is None and n < needed):
                 hint = "".join(f"; {m}" for m in spans.values())
                 raise DatasetError(
-                    f"video {str(path)!r} has {n} frames; the episode metadata needs {max(rows) + 1}{hint}"
+                    f"video {str(path)!r} has {n} frames; the episode metadata needs {needed}{hint}"
                 )
+        if asked is not None and len(slot) != len(asked):  # a row asked twice
+            for j, r in enumerate(asked):
+                out[j] = out[slot[r]]
         return out
 
     def _span_problem(
@@ -979,7 +1016,13 @@ class LeRobotDataset:
             f" from_timestamp = length / fps = {ep.length / self.fps:.4f} s (the segment is {why})"
         )
 
-    def _decode_png(self, key: str, camera: str, put: Callable[[int, np.ndarray], None]) -> None:
+    def _decode_png(
+        self,
+        key: str,
+        camera: str,
+        put: Callable[[int, np.ndarray], None],
+        only: Mapping[int, int] | None = None,
+    ) -> None:
         """Decode the image column ``key`` (dtype "image": struct<bytes, path> cells of PNG/JPEG bytes), calling
         ``put(global row, bgr)``. The column is streamed a few rows at a time (Arrow still reads one row group of
         it at once), so the encoded frames are never all in memory; each frame's bytes are viewed, not copied."""
@@ -1005,6 +1048,8 @@ class LeRobotDataset:
                 for cell in batch.column(0).flatten()[col_type.get_field_index("bytes")]:
                     i = int(rows[j])
                     j += 1
+                    if only is not None and i not in only:  # a row not asked for: not decoded
+                        continue
                     buf = cell.as_buffer() if cell.is_valid else None
                     img = (
                         cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
@@ -1028,10 +1073,12 @@ class LeRobotDataset:
         path: Path,
         visit: Callable[[int, np.ndarray], None],
         expect: tuple[str, tuple[int, int]] | None = None,
+        frames: set[int] | None = None,
     ) -> int:
-        """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frame count.
+        """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frames read.
 
-        ``expect``: (camera, (H, W)) the frames must have, as meta/info.json declares them.
+        ``expect``: (camera, (H, W)) the frames must have, as meta/info.json declares them. ``frames``: only these
+        are converted and visited (the others are only grabbed), and reading stops after the last of them.
         """
         if not path.is_file():
             raise DatasetError(f"video file {str(path)!r} is missing")
@@ -1041,9 +1088,14 @@ class LeRobotDataset:
                 f"OpenCV cannot open {str(path)!r} (codec unsupported by this OpenCV build? AV1 videos from"
                 " LeRobot may need re-encoding to mp4v/h264)"
             )
-        k = 0
+        k, last = 0, None if frames is None else max(frames)
         try:
-            while True:
+            while last is None or k <= last:
+                if frames is not None and k not in frames:
+                    if not cap.grab():  # decoded (later frames depend on it), not converted
+                        break
+                    k += 1
+                    continue
                 ok, bgr = cap.read()
                 if not ok:
                     break
