@@ -170,7 +170,9 @@ class SimRobot(_BridgeRobot):
         self._motor_bus = can.Bus(interface="virtual", channel=channel)
         self._bridge_bus = can.Bus(interface="virtual", channel=channel)
         # the checks first: a refused config must leave no bus or notifier thread behind
-        overrides = {"can_timeout_s": cfg.can_timeout_s, **dict(cfg.bridge_overrides)}
+        overrides = dict(cfg.bridge_overrides)
+        if "can_timeout_s" not in overrides and "safety" not in overrides:  # the caller's own wins
+            overrides["can_timeout_s"] = cfg.can_timeout_s
         try:
             self.bridge_config = koch_bridge_config(interface="virtual", channel=channel, **overrides)
             joints = joint_names(spec.action_names)  # LeRobot names: "<joint>.pos"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -317,6 +318,24 @@ def _dist_env() -> tuple[bool, int, int, int]:
     return False, 0, 1, 0
 
 
+def _flush_denormals_while_training(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Turns on flushing denormal floats for ``fn`` and back off after it: the setting is process-wide, and
+    code that runs after an in-process training (tests, notebooks) must see IEEE floats again."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        # denormals make CPU kernels ~100x slower when weights or activations get tiny; flushing them to zero
+        # changes no result a policy cares about
+        torch.set_flush_denormal(True)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_flush_denormal(False)
+
+    return wrapper
+
+
+@_flush_denormals_while_training
 def train(
     dataset: str | os.PathLike[str],
     cfg: Nr3dConfig | None,
@@ -460,9 +479,6 @@ def train(
         policy = build_policy(pcfg, stats_to_torch(compute_stats(ds, train_eps)))
     policy = policy.to(dev).train()
     depth_losses: list[float] = []
-    # denormal floats make CPU kernels ~100x slower when weights or activations get tiny; flushing them to zero
-    # changes no result a policy cares about
-    torch.set_flush_denormal(True)
     if tcfg.depth_pretrain_steps and loaded is None:
         from nr3d_export.depth_pretrain import pretrain_depth
 

@@ -8,6 +8,7 @@ resumes); ``nr3d-sim eval`` over HTTP prints its episode lines and the summary J
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -322,3 +323,20 @@ def test_a_refused_sim_robot_config_leaves_no_bus_thread_behind(session):
         SimRobot(spec, SimRobotConfig(task="touch_cube", bridge_overrides={"control_hz": 5}))
     left = [t.name for t in threading.enumerate() if t.ident not in before and t.is_alive()]
     assert not [n for n in left if "Notifier" in n], left
+
+
+def test_a_sim_robots_own_safety_section_keeps_its_can_timeout(session):
+    """bridge_overrides={"safety": ...} is the caller's whole safety section: SimRobot's own CAN timeout must not
+    replace the one in it (a 5 Hz bridge needs more than the 0.5 s default)."""
+    from nr3d_clients.arm_config import koch_bridge_config
+
+    spec = ZenohPolicy(session, "sim0", timeout=2.0).spec
+    custom = dataclasses.replace(koch_bridge_config().safety, can_timeout_s=1.0, max_step=0.05)
+    robot = SimRobot(
+        spec,
+        SimRobotConfig(task="touch_cube", bridge_overrides={"safety": custom, "control_hz": 5}),
+    )
+    try:
+        assert robot.bridge_config.safety == custom and robot.bridge_config.control_hz == 5
+    finally:
+        robot.close()

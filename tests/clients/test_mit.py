@@ -264,6 +264,8 @@ def test_a_late_register_echo_is_not_read_as_the_motors_state():
         as_state = mit.unpack_damiao_reply(echo, LIM)  # what it would have been taken for
         assert as_state.status == mit.STATUS_DISABLED and as_state.p < -12.4 and as_state.v < -27
         state = mit.pack_damiao_reply(mit.MotorReply(1, mit.STATUS_ENABLED, 0.5, 0.0, 0.0), LIM)
+        # a write whose echo comes too late for it (nothing answers within its wait)
+        assert mb.write_registers(mit.RID_CAN_TIMEOUT, {"a": 4000}, 0.01) == {}
         for data in (echo, state):
             motor_side.send(can.Message(arbitration_id=0x11, data=data, is_extended_id=False))
         fb = mb.collect(["a"], 0.5)
@@ -271,6 +273,10 @@ def test_a_late_register_echo_is_not_read_as_the_motors_state():
         assert mb.bad_replies == 0
         motor_side.send(can.Message(arbitration_id=0x11, data=echo, is_extended_id=False))
         assert mb.collect(["a"], 0.05) == {}  # an echo alone is no answer
+        # a frame that looks like the answer to a register this bus never asked for is read as state
+        other = mit.pack_register_reply(1, mit.OP_READ, 21, 0)
+        motor_side.send(can.Message(arbitration_id=0x11, data=other, is_extended_id=False))
+        assert "a" in mb.collect(["a"], 0.5)
 
 
 def test_motor_bus_register_writes_wait_for_each_motors_own_echo():

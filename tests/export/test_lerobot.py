@@ -562,3 +562,22 @@ def test_frames_at_decodes_only_the_rows_asked_for(tmp_path, video):
     assert fresh.frames_at("front", []).shape == (0, 24, 32, 3)
     with pytest.raises(DatasetError, match=r"frames \[21\] are out of range \[0, 21\)"):
         fresh.frames_at("front", [2, 21])
+
+
+def test_frames_at_refuses_a_video_shorter_than_its_metadata_like_images(tmp_path):
+    """A video that lost a frame mid-file: reading only up to the asked rows would hand back later frames one
+    late, with no error. Both readers refuse it."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=8, image_size=(32, 32))
+    video = root / "videos/observation.images.front/chunk-000/file-000.mp4"
+    cap, frames = cv2.VideoCapture(str(video)), []
+    while (frame := cap.read())[0]:
+        frames.append(frame[1])
+    cap.release()
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (32, 32))
+    for i, f in enumerate(frames):
+        if i != 5:
+            out.write(f)
+    out.release()
+    for read in (lambda ds: ds.images("front"), lambda ds: ds.frames_at("front", [1, 8])):
+        with pytest.raises(DatasetError, match=r"has 23 frames; the episode metadata needs 24"):
+            read(LeRobotDataset(root))

@@ -549,3 +549,12 @@ def test_a_fov_policy_gives_clients_without_intrinsics_the_pinhole_it_trained_wi
         np.testing.assert_allclose(policy.infer(bare_obs).actions, policy.infer(told_obs).actions, atol=1e-6)
     finally:
         policy.close()
+
+
+def test_training_leaves_denormal_floats_as_it_found_them(dataset, tmp_path):
+    """train() flushes denormals for speed; the setting is process-wide, so it is turned off again after."""
+    tiny = torch.tensor([1e-38]) / 10  # a float32 denormal unless flushed to zero
+    assert tiny.item() != 0.0
+    argv = [str(dataset), "--out", str(tmp_path / "d.pt"), "--steps", "1", "--batch-size", "2", "--quiet"]
+    assert main([*argv, *SET_ARGS]) == 0
+    assert (torch.tensor([1e-38]) / 10).item() != 0.0

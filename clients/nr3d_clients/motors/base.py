@@ -83,17 +83,6 @@ class MotorFeedback:
         return mit.status_name(self.status)
 
 
-def _is_any_register_reply(data: bytes, can_id: int) -> bool:
-    """An 8-byte [id_lo, id_hi, 0x33 | 0x55, rid, value] register answer of motor ``can_id``. A Damiao state reply
-    never looks like it: that would need the motor disabled, id < 16 and a position within 0.1 rad of -P_MAX."""
-    return (
-        len(data) == 8
-        and data[0] == can_id & 0xFF
-        and data[1] == can_id >> 8
-        and data[2] in (mit.OP_READ, mit.OP_WRITE)
-    )
-
-
 class MotorProtocol(ABC):
     """How one family of MIT-mode motors frames its messages. Commands go on ``spec.can_id``."""
 
@@ -195,6 +184,7 @@ class MotorBus:
         for m in motors:
             self._by_master.setdefault(m.master_id, []).append(m)
         self.bad_replies = 0
+        self._register_requests: set[tuple[int, int]] = set()  # (op, rid) of every register request sent
         self.last_bad_reply = ""
 
     def send(self, name: str, data: bytes) -> None:
@@ -235,6 +225,7 @@ class MotorBus:
     def _register_exchange(
         self, op: int, rid: int, frames: Mapping[str, bytes], timeout_s: float
     ) -> dict[str, int]:
+        self._register_requests.add((op, rid))
         for n, data in frames.items():
             spec = self.motors[n]
             if not get_protocol(spec.protocol).has_registers:
@@ -290,9 +281,11 @@ class MotorBus:
             return None
         data = bytes(msg.data)
         for spec in candidates:
-            # a late register echo (e.g. of a retried RID 9 write) is not state: parsed as a state reply it
-            # would read as disabled at -12.5 rad and -28 rad/s
-            if get_protocol(spec.protocol).has_registers and _is_any_register_reply(data, spec.can_id):
+            # a late answer to a register request this bus sent (e.g. a retried RID 9 write) is not state:
+            # parsed as a state reply it would read as a motor near -P_MAX at -28 rad/s. All four header bytes
+            # must match a request made, so a real state reply is dropped only if its status/id byte, position and
+            # velocity bytes spell exactly [id_lo, id_hi, op, rid] of one
+            if any(mit.is_register_reply(data, spec.can_id, op, rid) for op, rid in self._register_requests):
                 return None
             try:
                 reply = get_protocol(spec.protocol).parse_reply(spec, data)

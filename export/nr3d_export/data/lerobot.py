@@ -772,8 +772,10 @@ class LeRobotDataset:
 
     def frames_at(self, camera: str, rows: Sequence[int], size: tuple[int, int] | None = None) -> np.ndarray:
         """Frames ``rows`` (global indices, any order) of ``camera`` as uint8 (len(rows), H, W, 3) RGB, resized to
-        ``size`` if given. Decodes only what it needs, without caching: for a few frames of a large dataset (the
-        exporter's parity and calibration samples), where :meth:`images` would decode and hold every frame."""
+        ``size`` if given, without caching: for a few frames of a large dataset (the exporter's parity and
+        calibration samples), where :meth:`images` would convert, resize and hold every frame. Videos are still
+        read to their end (the other frames decoded but not converted) and checked as :meth:`images` checks
+        them; PNG frames not asked for are not decoded."""
         if camera not in self.cameras:
             raise DatasetError(f"camera {camera!r} is not in this dataset; it has {list(self.cameras)}")
         idx = [int(r) for r in rows]
@@ -964,17 +966,15 @@ class LeRobotDataset:
             rows.update({start + j: ep.from_index + j for j in range(ep.length)})
         for path, in_file in wanted.items():
             needed = max(in_file) + 1  # frames the metadata says the file has
-            if slot is not None:  # only the asked rows: skip the rest, stop after the last one
+            if slot is not None:  # only the asked rows are converted; every frame is still read (and counted)
                 in_file = {k: i for k, i in in_file.items() if i in slot}
-                if not in_file:
-                    continue
             n = self._read_video(
                 path,
                 lambda k, bgr, m=in_file: put(m[k], bgr) if k in m else None,
                 (camera, self.image_sizes[camera]),
                 frames=None if slot is None else set(in_file),
             )
-            if n <= max(in_file) or (slot is None and n < needed):
+            if n < needed:
                 hint = "".join(f"; {m}" for m in spans.values())
                 raise DatasetError(
                     f"video {str(path)!r} has {n} frames; the episode metadata needs {needed}{hint}"
@@ -1078,7 +1078,9 @@ class LeRobotDataset:
         """Decode ``path`` sequentially, calling ``visit(k, bgr)`` for frame k; returns the frames read.
 
         ``expect``: (camera, (H, W)) the frames must have, as meta/info.json declares them. ``frames``: only these
-        are converted and visited (the others are only grabbed), and reading stops after the last of them.
+        are converted and visited; the others are only grabbed (decoded, not converted), to the end of the file,
+        so the count still tells a video too short for its metadata, and frames after a lost one are not
+        taken for the ones the metadata names.
         """
         if not path.is_file():
             raise DatasetError(f"video file {str(path)!r} is missing")
@@ -1088,9 +1090,9 @@ class LeRobotDataset:
                 f"OpenCV cannot open {str(path)!r} (codec unsupported by this OpenCV build? AV1 videos from"
                 " LeRobot may need re-encoding to mp4v/h264)"
             )
-        k, last = 0, None if frames is None else max(frames)
+        k = 0
         try:
-            while last is None or k <= last:
+            while True:
                 if frames is not None and k not in frames:
                     if not cap.grab():  # decoded (later frames depend on it), not converted
                         break
