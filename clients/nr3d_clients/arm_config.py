@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from nr3d_clients.motors import mit
 from nr3d_clients.motors.base import MotorSpec, check_motor_ids
-from nr3d_serve.errors import ConfigError, SafetyError
+from nr3d_serve.errors import ConfigError, ProtocolError, SafetyError
 from nr3d_serve.spec import KOCH_JOINTS
 
 if TYPE_CHECKING:
@@ -178,11 +178,13 @@ class SafetyConfig:
                 f" (default {DEFAULT_CAN_TIMEOUT_S})"
             )
         _positive("safety", "can_timeout_s", to)
-        if to > mit.UINT32_MAX * mit.CAN_TIMEOUT_UNIT_S or round(to / mit.CAN_TIMEOUT_UNIT_S) < 1:
+        try:
+            mit.can_timeout_units(to)
+        except ProtocolError:
             raise SafetyError(
                 f"safety: can_timeout_s={to!r} is invalid: expected {mit.CAN_TIMEOUT_UNIT_S:g} s to"
                 f" {mit.UINT32_MAX * mit.CAN_TIMEOUT_UNIT_S:g} s (RID 9 counts 50 µs units in a uint32)"
-            )
+            ) from None
         if self.watchdog_disable_s <= self.watchdog_hold_s:
             raise SafetyError(
                 f"safety: watchdog_disable_s={self.watchdog_disable_s!r} must exceed "

@@ -226,9 +226,10 @@ def test_register_frames_match_the_documented_bytes_and_round_trip():
         mit.register_write_request(1, 9, -1)
     with pytest.raises(ProtocolError, match="not a uint32"):
         mit.register_write_request(1, 9, 0.5)  # type: ignore[arg-type]
-    for bad in (0.0, 1e-6, math.nan, math.inf, (mit.UINT32_MAX + 1) * 50e-6):
+    for bad in (0.0, 1e-6, math.nan, math.inf, (mit.UINT32_MAX + 1) * 50e-6, 1e308):
         with pytest.raises(ProtocolError, match="CAN timeout"):
             mit.can_timeout_units(bad)
+    assert mit.can_timeout_units(0.0, allow_off=True) == 0  # "off", as a motor's flash may hold it
 
 
 @pytest.mark.parametrize(

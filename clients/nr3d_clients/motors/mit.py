@@ -300,16 +300,18 @@ def pack_register_reply(can_id: int, op: int, rid: int, value: int) -> bytes:
     return bytes([can_id & 0xFF, can_id >> 8, op, rid]) + value.to_bytes(4, "little")
 
 
-def can_timeout_units(seconds: float) -> int:
+def can_timeout_units(seconds: float, allow_off: bool = False) -> int:
     """A CAN timeout in seconds as RID 9's count of 50 µs units, rounded to the nearest unit.
 
-    ProtocolError when it is not finite, or outside 1..UINT32_MAX units (0, off, is never produced here)."""
+    ProtocolError when it is not finite, or outside 1..UINT32_MAX units (0, off, only with ``allow_off``)."""
     if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
         raise ProtocolError(f"CAN timeout {seconds!r} s is not a finite number of seconds")
-    units = round(seconds / CAN_TIMEOUT_UNIT_S)
-    if not 1 <= units <= UINT32_MAX:
+    huge = abs(seconds) > 2 * UINT32_MAX * CAN_TIMEOUT_UNIT_S  # checked first: rounding it could overflow
+    units = 0 if huge else round(seconds / CAN_TIMEOUT_UNIT_S)
+    if huge or not (0 if allow_off else 1) <= units <= UINT32_MAX:
+        count = "more than a uint32 of" if huge else f"{units}"
         raise ProtocolError(
-            f"CAN timeout {seconds!r} s is {units} units of 50 µs: expected 1..{UINT32_MAX}"
+            f"CAN timeout {seconds!r} s is {count} units of 50 µs: expected {0 if allow_off else 1}..{UINT32_MAX}"
             f" ({CAN_TIMEOUT_UNIT_S:g} s .. {UINT32_MAX * CAN_TIMEOUT_UNIT_S:g} s)"
         )
     return units

@@ -29,7 +29,7 @@ import can
 import numpy as np
 
 from nr3d_clients.motors import mit
-from nr3d_serve.errors import ConfigError
+from nr3d_serve.errors import ConfigError, ProtocolError
 
 
 @dataclass(frozen=True)
@@ -59,11 +59,13 @@ class SimMotorConfig:
             raise ConfigError(
                 f"sim motor {self.name!r}: can_timeout_s={self.can_timeout_s!r} must be >= 0 (0 = off)"
             )
-        if round(self.can_timeout_s / mit.CAN_TIMEOUT_UNIT_S) > mit.UINT32_MAX:
+        try:
+            mit.can_timeout_units(self.can_timeout_s, allow_off=True)
+        except ProtocolError:
             raise ConfigError(
                 f"sim motor {self.name!r}: can_timeout_s={self.can_timeout_s!r} does not fit RID 9's uint32 of"
                 " 50 µs units"
-            )
+            ) from None
         if not (0 < self.can_id < 0x7FF and 0 <= self.master_id <= 0x7FF and self.master_id != self.can_id):
             raise ConfigError(
                 f"sim motor {self.name!r}: bad ids can_id={self.can_id!r} master_id={self.master_id!r}"
@@ -99,7 +101,7 @@ class _Motor:
     )
 
     def __post_init__(self) -> None:
-        self.timeout_units = round(self.cfg.can_timeout_s / mit.CAN_TIMEOUT_UNIT_S)
+        self.timeout_units = mit.can_timeout_units(self.cfg.can_timeout_s, allow_off=True)
 
 
 class SimMotorBank:

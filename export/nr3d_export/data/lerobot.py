@@ -789,7 +789,8 @@ class LeRobotDataset:
         cached = self._image_cache.get((camera, None if size == self.image_sizes[camera] else size))
         if cached is not None:
             return cached[idx]
-        return self._decode(camera, size, idx)
+        distinct, where = np.unique(idx, return_inverse=True)  # a row asked twice is decoded once
+        return self._decode(camera, size, distinct.tolist())[where]
 
     def depth(self, camera: str) -> np.ndarray:
         """Ground-truth depth (metres) of ``camera`` as float32 (N, H, W), when the dataset recorded it."""
@@ -904,13 +905,12 @@ class LeRobotDataset:
     def _decode(
         self, camera: str, size: tuple[int, int] | None, rows: Sequence[int] | None = None
     ) -> np.ndarray:
-        """Every frame of ``camera`` (N, H, W, 3) RGB, or only the global ``rows`` (in their order)."""
+        """Every frame of ``camera`` (N, H, W, 3) RGB, or only the global ``rows`` (distinct, in their order)."""
         key = self.camera_keys[self.cameras.index(camera)]
         h, w = size or self.image_sizes[camera]
         # global row -> where it goes in ``out``; None: every row, in order
-        asked = None if rows is None else [int(r) for r in rows]  # ("rows" is reused below for a file's rows)
-        slot = None if asked is None else {r: j for j, r in enumerate(asked)}
-        out = np.empty((self.num_frames if asked is None else len(asked), h, w, 3), dtype=np.uint8)
+        slot = None if rows is None else {int(r): j for j, r in enumerate(rows)}
+        out = np.empty((self.num_frames if slot is None else len(slot), h, w, 3), dtype=np.uint8)
 
         def put(i: int, bgr: np.ndarray) -> None:
             if bgr.shape[:2] != (h, w):
@@ -920,9 +920,6 @@ class LeRobotDataset:
 
         if self.features[key].get("dtype") == "image":
             self._decode_png(key, camera, put, slot)
-            if asked is not None and len(slot) != len(asked):  # a row asked twice
-                for j, r in enumerate(asked):
-                    out[j] = out[slot[r]]
             return out
         tmpl = self.info.get("video_path") or VIDEO_PATH
         # video file -> {frame number in the file: global row}; each file is then decoded once, in order.
@@ -979,9 +976,6 @@ class LeRobotDataset:
                 raise DatasetError(
                     f"video {str(path)!r} has {n} frames; the episode metadata needs {needed}{hint}"
                 )
-        if asked is not None and len(slot) != len(asked):  # a row asked twice
-            for j, r in enumerate(asked):
-                out[j] = out[slot[r]]
         return out
 
     def _span_problem(
