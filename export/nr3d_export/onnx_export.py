@@ -226,7 +226,7 @@ def _check_io(model: onnx.ModelProto, spec: PolicySpec, h: int, w: int) -> None:
 
 
 def _bound_text(r: ParityReport) -> str:
-    """``1e-04`` or ``1e-04 x max(1, scale) per dim (up to 0.0123; max scaled error 1.5e-06)``."""
+    """``0.0001``, or ``0.0001 x max(1, the dimension's scale), up to 0.0109; max error / scale 1.4e-06``."""
     if r.max_tol_scale <= 1.0:
         return f"{r.tol:g}"
     return (
