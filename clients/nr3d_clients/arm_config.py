@@ -34,7 +34,7 @@ from nr3d_serve.spec import KOCH_JOINTS
 if TYPE_CHECKING:
     from nr3d_clients.sim.can_motors import SimMotorConfig
 
-# Ranges (rad) from koch-arm.md (Menagerie model).
+# Ranges (rad) of the published Koch v1.1 model (MuJoCo Menagerie).
 KOCH_RANGES = {
     "shoulder_pan": (-2.2, 2.2),
     "shoulder_lift": (-1.57, 0.6),

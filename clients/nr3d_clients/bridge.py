@@ -225,6 +225,7 @@ class Bridge:
         faulty = [f"{n!r} ({fb[n].status_name})" for n in self.names if n not in fb or fb[n].fault]
         if faulty:
             raise MotorError(f"motor fault at start: {', '.join(faulty)}; fix it, then clear or power-cycle")
+        self._check_mit_limits()  # before the range check: positions decoded at the wrong scale mislead it
         q = np.array([fb[n].position for n in self.names])
         margin = self.config.safety.start_margin
         for i, n in enumerate(self.names):
@@ -377,37 +378,32 @@ class Bridge:
             fb = {**fb, **self._probe_all()}
         return fb
 
-    def _set_can_timeouts(self) -> None:
-        """Write ``can_timeout_s`` into every motor's own CAN timeout (Damiao RID 9) and check each echo.
-
-        Before every enable (start, reset, re-arm): a motor power-cycled since the last start is back on the
-        value in its flash. Nothing is saved to flash. Up to 3 tries within ``start_timeout_s``; a motor that
-        does not answer or echoes another value -> MotorError naming it, and nothing is enabled."""
-        seconds = self.config.safety.can_timeout_s
-        units = mit.can_timeout_units(seconds)
+    def _register_motors(self) -> list[str]:
+        """The motors whose protocol has registers (Damiao); one warning for those without."""
         capable = [n for n in self.names if get_protocol(self._mb.motors[n].protocol).has_registers]
         without = [n for n in self.names if n not in capable]
         if without and not self._warned_no_registers:
             self._warned_no_registers = True
             log.warning(
                 "motor(s) %s have no register access: their own command timeout (what stops them when the"
-                " bridge dies) is NOT set by the bridge; set it with the vendor's tool",
+                " bridge dies) is NOT set by the bridge, nor their P/V/T_MAX ranges checked against the"
+                " config; set and check them with the vendor's tool",
                 ", ".join(self._describe(n) for n in without),
             )
-        if not capable:
-            return
+        return capable
+
+    def _exchange(self, names: list[str], what: str, ask: Any) -> dict[str, int]:
+        """``ask(missing, timeout_s)`` (one register read or write round) up to 3 times within
+        ``start_timeout_s``; MotorError naming every motor that never answered (and nothing is enabled)."""
         total = self.config.start_timeout_s
-        echoed: dict[str, int] = {}
+        got: dict[str, int] = {}
         bad_before = self._mb.bad_replies
         for _ in range(3):
-            missing = [n for n in capable if n not in echoed]
+            missing = [n for n in names if n not in got]
             if not missing:
                 break
-            echoed.update(
-                self._mb.write_registers(mit.RID_CAN_TIMEOUT, dict.fromkeys(missing, units), total / 3)
-            )
-        what = f"RID {mit.RID_CAN_TIMEOUT} (CAN timeout) = {units} x 50 µs = {seconds:g} s"
-        silent = [n for n in capable if n not in echoed]
+            got.update(ask(missing, total / 3))
+        silent = [n for n in names if n not in got]
         if silent:
             bad = (
                 f"; last malformed reply: {self._mb.last_bad_reply}"
@@ -417,9 +413,60 @@ class Bridge:
             raise MotorError(
                 "motor(s) "
                 + ", ".join(self._describe(n) for n in silent)
-                + f" did not answer the register write {what} within {total} s{bad}; nothing was enabled:"
+                + f" did not answer the {what} within {total} s{bad}; nothing was enabled:"
                 " check the firmware supports register access on 0x7FF (or the protocol setting)"
             )
+        return got
+
+    def _check_mit_limits(self) -> None:
+        """Read every Damiao motor's P/V/T_MAX registers (RID 21-23) and refuse to go on when one differs from
+        the motor's ``p_max``/``v_max``/``t_max``: the motor would read every command frame (and the bridge every
+        reply) at another scale, so a position target of 1 rad could move it to 0.25 rad, or to 4 rad.
+
+        Read, never written: which side is right is for a person to decide. At every start, reset and re-arm
+        (a motor swapped on the same id carries its own flash). MotorError naming each motor, register, the
+        value it holds and the configured one; nothing is enabled."""
+        capable = self._register_motors()
+        if not capable:
+            return
+        wrong = []
+        for field, rid in mit.LIMIT_REGISTERS.items():
+            raw = self._exchange(
+                capable,
+                f"register read RID {rid} ({field.upper()})",
+                lambda names, t, rid=rid: self._mb.read_registers(rid, names, t),
+            )
+            for n in capable:
+                held, want = mit.register_to_float(raw[n]), float(getattr(self._mb.motors[n], field))
+                if not (math.isfinite(held) and abs(held - want) <= 1e-4 * max(1.0, abs(want))):
+                    wrong.append(
+                        f"{self._describe(n)} RID {rid} holds {held:g}, its config says {field} = {want:g}"
+                    )
+        if wrong:
+            raise MotorError(
+                "motor mapping ranges differ from the config (every command would be read at another scale): "
+                + "; ".join(wrong)
+                + ". Set p_max/v_max/t_max in the arm config to the motor's values (or the registers with the"
+                " vendor's tool); nothing was enabled"
+            )
+
+    def _set_can_timeouts(self) -> None:
+        """Write ``can_timeout_s`` into every motor's own CAN timeout (Damiao RID 9) and check each echo.
+
+        Before every enable (start, reset, re-arm): a motor power-cycled since the last start is back on the
+        value in its flash. Nothing is saved to flash. Up to 3 tries within ``start_timeout_s``; a motor that
+        does not answer or echoes another value -> MotorError naming it, and nothing is enabled."""
+        seconds = self.config.safety.can_timeout_s
+        units = mit.can_timeout_units(seconds)
+        capable = self._register_motors()
+        if not capable:
+            return
+        what = f"register write RID {mit.RID_CAN_TIMEOUT} (CAN timeout) = {units} x 50 µs = {seconds:g} s"
+        echoed = self._exchange(
+            capable,
+            what,
+            lambda names, t: self._mb.write_registers(mit.RID_CAN_TIMEOUT, dict.fromkeys(names, units), t),
+        )
         wrong = [
             f"{self._describe(n)} holds {echoed[n]} ({mit.can_timeout_seconds(echoed[n]):g} s)"
             for n in capable
@@ -427,7 +474,7 @@ class Bridge:
         ]
         if wrong:
             raise MotorError(
-                f"register write {what} refused: motor(s) {', '.join(wrong)} after the write; nothing was enabled"
+                f"{what} refused: motor(s) {', '.join(wrong)} after the write; nothing was enabled"
             )
         level = logging.DEBUG if self._logged_timeouts else logging.INFO  # once, not every episode's start
         self._logged_timeouts = True

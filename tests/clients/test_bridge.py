@@ -49,7 +49,7 @@ LIM = mit.MitLimits(12.5, 30.0, 10.0)
 class Arm:
     """Koch sim motors + a trivial plant (I qdd = tau - b qd per joint) + a bridge + a bus sniffer."""
 
-    def __init__(self, q0=Q0, power_on_timeout_s: float = 0.2, **overrides):
+    def __init__(self, q0=Q0, power_on_timeout_s: float = 0.2, motor_ranges=None, **overrides):
         ch = f"arm-{next(_channels)}"
         self.t = 0.0
         self.lock = threading.Lock()
@@ -57,6 +57,8 @@ class Arm:
         self.buses = [bus(), bus(), bus()]
         # power_on_timeout_s: the motors' CAN timeout (RID 9) from their flash, until the bridge writes its own
         sims = koch_sim_motor_configs(can_timeout_s=power_on_timeout_s)
+        # motor_ranges: {name: {"p_max": ...}}, what that motor's RID 21-23 hold (and its frames use)
+        sims = [dataclasses.replace(m, **(motor_ranges or {}).get(m.name, {})) for m in sims]
         self.bank = SimMotorBank(self.buses[0], sims, clock=self.clock)
         self.bank.start()
         self.sniffer = self.buses[2]
@@ -309,29 +311,74 @@ def test_start_writes_the_configured_can_timeout_into_every_motor_before_enablin
         assert [a.bank.can_timeout_s(n) for n in NAMES] == pytest.approx([0.15] * 6)
         frames = a.sniffed()
         enable_at = min(i for i, m in enumerate(frames) if bytes(m.data) == mit.ENABLE)
-        writes = [bytes(m.data) for m in frames[:enable_at] if m.arbitration_id == mit.REGISTER_ID]
+        regs = [bytes(m.data) for m in frames[:enable_at] if m.arbitration_id == mit.REGISTER_ID]
+        writes = [d for d in regs if d[2] == mit.OP_WRITE]
         # one write per motor (3000 units of 50 µs = 0.15 s), every one before the first enable, none saved
         assert writes == [mit.register_write_request(i + 1, mit.RID_CAN_TIMEOUT, 3000) for i in range(6)]
+        # and before it, one read per motor of each of its P/V/T_MAX registers
+        reads = [d for d in regs if d[2] == mit.OP_READ]
+        assert reads == [mit.register_read_request(i + 1, rid) for rid in (21, 22, 23) for i in range(6)]
+        assert regs.index(reads[-1]) < regs.index(writes[0])
         assert not any(m.arbitration_id == mit.REGISTER_ID and m.data[2] == mit.OP_SAVE for m in frames)
         assert a.bridge.mode == "holding" and _statuses(a) == [mit.STATUS_ENABLED] * 6
     finally:
         a.close()
 
 
-def test_a_motor_that_never_answers_the_register_write_is_named_and_nothing_is_enabled(arm):
+def test_a_motor_that_never_answers_register_access_is_named_and_nothing_is_enabled(arm):
     arm.bank.set_registers_silent("elbow_flex")  # answers commands, ignores registers (a look-alike firmware)
     with pytest.raises(
         MotorError, match=r"'elbow_flex' \(can_id 0x3, reply id 0x13, protocol damiao\) did not"
     ) as e:
         arm.bridge.start()
     msg = str(e.value)
-    assert "RID 9" in msg and "0.2 s" in msg and "within 0.25 s" in msg and "nothing was enabled" in msg, msg
+    assert (
+        "register read RID 21 (P_MAX)" in msg and "within 0.25 s" in msg and "nothing was enabled" in msg
+    ), msg
     assert "shoulder_pan" not in msg
-    assert arm.bank.frame_counts("elbow_flex")["register_write"] == 3  # retried like the start probe
+    counts = arm.bank.frame_counts("elbow_flex")
+    assert counts["register_read"] == 3 and counts["register_write"] == 0  # retried like the start probe
     assert _no_enable_was_sent(arm)
     assert arm.bridge.mode == "idle"
     with pytest.raises(MotorError, match="not started"):
         arm.bridge.tick()
+
+
+def test_a_motor_mapping_other_ranges_than_its_config_is_named_and_nothing_is_enabled():
+    # elbow_flex's flash maps positions over +-pi (the bridge's config says +-12.5 rad): the same 16-bit field
+    # means a position 4x smaller to it, so a hold command at 0.4 rad would pull it to 0.1 rad; gripper's
+    # torque range is 28 N·m (a DM4340) where the config says 10
+    ranges = {"elbow_flex": {"p_max": math.pi}, "gripper": {"t_max": 28.0}}
+    a = Arm(motor_ranges=ranges)
+    try:
+        with pytest.raises(MotorError, match="motor mapping ranges differ from the config") as e:
+            a.bridge.start()
+        msg = str(e.value)
+        assert (
+            "'elbow_flex' (can_id 0x3" in msg and "RID 21 holds 3.14159, its config says p_max = 12.5" in msg
+        )
+        assert "'gripper' (can_id 0x6" in msg and "RID 23 holds 28, its config says t_max = 10" in msg
+        assert "shoulder_pan" not in msg and "nothing was enabled" in msg
+        assert _no_enable_was_sent(a) and a.bridge.mode == "idle"
+        # the commanded torque was zero throughout (zero-gain probes only): nothing moved the arm
+        assert np.allclose(a.q, Q0, atol=1e-6)
+    finally:
+        a.close()
+
+
+def test_ranges_that_match_the_config_start_including_float32_rounding():
+    # a DM4310-48V (v_max 50) on the wrist and an odd p_max that float32 cannot hold exactly, set alike in
+    # the motor and the config: the bridge starts and the positions read back at the right scale
+    ranges = {"wrist_flex": {"v_max": 50.0}, "shoulder_pan": {"p_max": 3.14159265358979}}
+    a = Arm(motor_ranges=ranges)
+    try:
+        motors = tuple(dataclasses.replace(m, **ranges.get(m.name, {})) for m in a.cfg.motors)
+        a.bridge = Bridge(a.buses[1], dataclasses.replace(a.cfg, motors=motors), clock=a.clock)
+        st = a.bridge.start()
+        assert a.bridge.mode == "holding"
+        assert np.allclose(st.positions, Q0, atol=1e-3)
+    finally:
+        a.close()
 
 
 def test_a_motor_that_keeps_another_timeout_is_named_and_nothing_is_enabled():

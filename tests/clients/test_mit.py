@@ -1,4 +1,4 @@
-"""MIT codec against frames packed by hand from the documented layout (can-motors.md)."""
+"""MIT codec against frames packed by hand from the published MIT-mode layout."""
 
 from __future__ import annotations
 
@@ -307,3 +307,15 @@ def test_motor_bus_register_writes_wait_for_each_motors_own_echo():
         assert mb.read_registers(mit.RID_CAN_TIMEOUT, ["a"], 0.05) == {}  # nobody answers: absent, no raise
         with pytest.raises(ConfigError, match=r"'c' \(protocol cubemars\) has no register access"):
             mb.write_registers(mit.RID_CAN_TIMEOUT, {"c": 4000}, 0.05)
+
+
+def test_float_registers_hold_float32_bits_little_endian():
+    # RID 21 of a DM4310: P_MAX 12.5 rad is 0x41480000 as float32; the reply carries it as 00 00 48 41
+    assert mit.float_to_register(12.5) == 0x41480000
+    frame = mit.pack_register_reply(1, mit.OP_READ, mit.RID_P_MAX, mit.float_to_register(12.5))
+    assert frame == bytes([0x01, 0x00, 0x33, 0x15, 0x00, 0x00, 0x48, 0x41])
+    value = mit.parse_register_reply(frame, 1, mit.OP_READ, mit.RID_P_MAX)
+    assert mit.register_to_float(value) == 12.5
+    # values float32 cannot hold come back rounded (the bridge compares with a relative tolerance)
+    assert abs(mit.register_to_float(mit.float_to_register(math.pi)) - math.pi) < 1e-6
+    assert math.isnan(mit.register_to_float(0x7FC00000))

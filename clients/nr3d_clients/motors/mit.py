@@ -1,6 +1,6 @@
 """The MIT-mode CAN motor codec: command frames, Damiao and CubeMars replies, special frames.
 
-Byte layouts are those of /work/shared/reference/can-motors.md (classic CAN, standard ids, big-endian fields):
+Byte layouts as the motor vendors publish them (classic CAN, standard ids, big-endian fields; docs/bridge.md):
 
     command  (8 bytes, on the motor's id):  p 16 | v 12 | kp 12 | kd 12 | tau_ff 12
     Damiao reply (8 bytes, on the master id): status 4 | id 4 | p 16 | v 12 | tau 12 | T_mos u8 | T_rotor u8
@@ -19,6 +19,7 @@ numpy-free and dependency-free so that firmware-side code (the simulated motors)
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 from nr3d_serve.errors import ProtocolError, SafetyError
@@ -48,6 +49,11 @@ UINT32_MAX = 0xFFFFFFFF
 # reports STATUS_COMM_LOST. Counted in units of 50 µs (uint32); 0 disables it.
 RID_CAN_TIMEOUT = 9
 CAN_TIMEOUT_UNIT_S = 50e-6
+# RID 21-23: the ranges the motor maps a frame's position, velocity and torque fields to (float32 bits in the
+# register's uint32). A motor whose registers disagree with the bridge's MitLimits reads every command at another
+# scale: a position of 1 rad encoded for +-12.5 rad means 0.25 rad to a motor mapping +-3.14.
+RID_P_MAX, RID_V_MAX, RID_T_MAX = 21, 22, 23
+LIMIT_REGISTERS = {"p_max": RID_P_MAX, "v_max": RID_V_MAX, "t_max": RID_T_MAX}
 
 # Damiao status nibble (reply byte 0, high 4 bits).
 STATUS_DISABLED = 0x0
@@ -298,6 +304,16 @@ def pack_register_reply(can_id: int, op: int, rid: int, value: int) -> bytes:
     if not 0 <= op <= 0xFF or not 0 <= value <= UINT32_MAX:
         raise ProtocolError(f"register reply: op={op!r} or value={value!r} out of range")
     return bytes([can_id & 0xFF, can_id >> 8, op, rid]) + value.to_bytes(4, "little")
+
+
+def float_to_register(x: float) -> int:
+    """A float as the uint32 holding its float32 bits (RID 21-23 and Damiao's other float registers)."""
+    return struct.unpack("<I", struct.pack("<f", x))[0]
+
+
+def register_to_float(value: int) -> float:
+    """The float32 whose bits a register's uint32 holds."""
+    return struct.unpack("<f", struct.pack("<I", value & UINT32_MAX))[0]
 
 
 def can_timeout_units(seconds: float, allow_off: bool = False) -> int:

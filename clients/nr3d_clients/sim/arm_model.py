@@ -1,6 +1,6 @@
 """The project's own MJCF of a Koch-style arm, built from primitive shapes (no copied model or mesh files).
 
-Kinematics follow the published Koch v1.1 numbers (/work/shared/reference/koch-arm.md): body offsets and joint
+Kinematics follow the published Koch v1.1 numbers (docs/sim.md): body offsets and joint
 axes are given in the arm frame, in which the arm reaches along -x at home. The arm's base is yawed by -90 deg in
 the world, so the arm faces world +y (the workspace lies at y > 0) with the table top at z = 0.
 

@@ -5,14 +5,16 @@ adapter) and answers every frame addressed to one of its motors at once, from a 
 hardware does. The physics (MuJoCo, or a trivial integrator in tests) calls :meth:`SimMotorBank.torques` every
 substep to get the MIT-law torque and reports the resulting state with :meth:`update_measurement`.
 
-Modelled firmware behaviour (can-motors.md):
+Modelled firmware behaviour (the Damiao MIT-mode protocol, docs/bridge.md):
 - enable (FF..FC), disable (FD), set-zero (FE: the present position becomes 0), clear-error (FB);
 - the last command is kept while disabled and applied on enable (the "kick" hazard is real here too);
 - CAN timeout: enabled and no frame within the timeout of *sim* time -> status D, torque off, latched. The
   timeout is register RID 9 (50 µs units): ``SimMotorConfig.can_timeout_s`` is its power-on value, and a
   register write (0x55, RID 9) on 0x7FF changes it at once, enabled or not; a read (0x33) reports it. Both
-  are answered on the master id with [id_lo, id_hi, op, 9, value u32 LE]. Other registers and save-to-flash
-  (0xAA) are not modelled: ignored without a reply. Register frames do not count as commands for the timeout;
+  are answered on the master id with [id_lo, id_hi, op, 9, value u32 LE]. A read of RID 21-23 reports the
+  motor's p_max / v_max / t_max (float32 bits), the ranges its frames use. Other registers, writes to RID 21-23
+  and save-to-flash (0xAA) are not modelled: ignored without a reply. Register frames do not count as commands
+  for the timeout;
 - torque clamped to min(T_MAX, torque_limit); faults (inject_fault), silence (set_silent) and register
   firmware that ignores or refuses writes (set_registers_silent, set_registers_read_only) as test hooks.
 Only python-can and numpy: no MuJoCo import, so the bank also runs against a real CAN adapter.
@@ -102,6 +104,9 @@ class _Motor:
 
     def __post_init__(self) -> None:
         self.timeout_units = mit.can_timeout_units(self.cfg.can_timeout_s, allow_off=True)
+
+
+_LIMIT_FIELDS = {rid: field for field, rid in mit.LIMIT_REGISTERS.items()}  # RID 21-23 -> config field
 
 
 class SimMotorBank:
@@ -197,8 +202,16 @@ class SimMotorBank:
         op = data[2]
         if op == mit.OP_REFRESH:
             return self._reply(m)
+        if op == mit.OP_READ and len(data) >= 4 and data[3] in _LIMIT_FIELDS:
+            m.frames["register_read"] += 1
+            if m.registers_silent:
+                return None
+            rid = data[3]
+            held = mit.float_to_register(getattr(m.cfg, _LIMIT_FIELDS[rid]))
+            value = mit.pack_register_reply(m.cfg.can_id, op, rid, held)
+            return can.Message(arbitration_id=m.cfg.master_id, data=value, is_extended_id=False)
         if op not in (mit.OP_READ, mit.OP_WRITE) or len(data) < 4 or data[3] != mit.RID_CAN_TIMEOUT:
-            return None  # other registers and save-to-flash are not modelled
+            return None  # other registers, writes to RID 21-23 and save-to-flash are not modelled
         if op == mit.OP_WRITE:
             if len(data) != 8:
                 self.errors.append(
