@@ -474,7 +474,7 @@ def test_opening_an_image_dataset_leaves_its_png_frames_on_disk(tmp_path):
     root = tmp_path / "ds"
     written = _record_noise_png(root)
     data = pq.ParquetFile(root / "data/chunk-000/file-000.parquet")
-    assert data.metadata.num_row_groups == 2  # 120 frames in row groups of 100
+    assert data.metadata.num_row_groups == 2  # episodes of 70 and 50 frames, row groups of at most 100
     png_bytes = sum(
         len(cell["bytes"])
         for c in written
@@ -490,6 +490,46 @@ def test_opening_an_image_dataset_leaves_its_png_frames_on_disk(tmp_path):
     for c, frames in written.items():  # PNG is lossless: every frame back exactly, across the row groups
         np.testing.assert_array_equal(ds.images(c), frames)
     assert pa.total_allocated_bytes() - before < 0.02 * png_bytes  # nothing of the column kept after decoding
+
+
+def test_recording_holds_one_episode_in_memory_not_the_dataset(tmp_path):
+    """Each save_episode writes its PNG frames, rows and depth maps to disk: what the writer holds stays flat
+    however many episodes are recorded (it used to keep every PNG and depth map until finalize)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(5)
+    size, n_eps, n = (48, 64), 10, 40
+    frames = {c: rng.integers(0, 256, (n_eps, n, *size, 3), dtype=np.uint8) for c in ("front", "side")}
+    depth = rng.uniform(0.2, 2.0, (n_eps, n, *size)).astype(np.float16)
+    held = []
+    w = LeRobotWriter(
+        tmp_path / "ds",
+        30,
+        "koch",
+        ["front", "side"],
+        size,
+        NAMES,
+        NAMES,
+        video=False,
+        depth_cameras=["front"],
+    )
+    tracemalloc.start()
+    try:
+        for e in range(n_eps):
+            for t in range(n):
+                imgs = {c: frames[c][e, t] for c in frames}
+                w.add_frame(imgs, np.zeros(6), np.zeros(6), "pick", depth={"front": depth[e, t]})
+            w.save_episode()
+            held.append(tracemalloc.get_traced_memory()[0] + pa.total_allocated_bytes())
+    finally:
+        tracemalloc.stop()
+    root = w.finalize()
+    per_episode = sum(f[0].nbytes for f in frames.values()) // 5  # ~PNG of noise (no compression) + depth
+    assert held[-1] - held[1] < per_episode, (held, per_episode)  # old code: ~8 episodes' worth more
+    ds = LeRobotDataset(root)
+    np.testing.assert_array_equal(ds.images("side"), frames["side"].reshape(-1, *size, 3))
+    np.testing.assert_array_equal(ds.depth("front"), depth.reshape(-1, *size).astype(np.float32))
+    assert ds.num_frames == n_eps * n and not list(root.rglob(".depth-*"))
 
 
 def test_image_frames_land_on_their_index_rows_across_files_and_row_groups(tmp_path):

@@ -53,6 +53,7 @@ INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_ind
 # Parquet row group of an image-dtype data file, in frames (as Hugging Face datasets writes image datasets): the
 # reader decodes one row group of one camera's PNG column at a time, so this bounds its memory while decoding.
 IMAGE_ROW_GROUP_ROWS = 100
+_IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # LeRobot's "image" column
 # rows per Arrow batch when streaming PNG cells for decoding
 PNG_BATCH_ROWS = 16
 
@@ -206,6 +207,10 @@ class _Episode:
 class LeRobotWriter:
     """Writes a LeRobotDataset v3.0 directory; nothing appears at ``root`` until :meth:`finalize` succeeds.
 
+    Each :meth:`save_episode` streams that episode to disk (its rows and PNG frames to the data parquet, one
+    row group per ``IMAGE_ROW_GROUP_ROWS`` frames; its video frames to the encoders; its depth maps to a raw
+    file turned into the ``.npy`` at :meth:`finalize`), so memory holds one episode, not the dataset.
+
     ``cameras``: names (``front`` -> feature ``observation.images.front``); ``image_size``: (H, W) for all cameras
     or a dict per camera. ``intrinsics``: 3x3 pixel matrices at that size per camera, or None when unknown.
     ``video=False`` stores frames as lossless PNG bytes in the data parquet (LeRobot dtype "image") instead of
@@ -290,12 +295,11 @@ class LeRobotWriter:
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = make_temp_dir(self.root.parent, prefix=f".{self.root.name}.partial-")
         self._episode = _Episode()
-        self._rows: dict[str, list[np.ndarray]] = {k: [] for k in (STATE_KEY, ACTION_KEY, *INDEX_COLUMNS)}
-        self._png_rows: dict[str, list[bytes]] = {c: [] for c in self.cameras}
+        self._data: pq.ParquetWriter | None = None  # opened by the first save_episode
         self._episodes: list[dict[str, Any]] = []
         self._tasks: dict[str, int] = {}
         self._writers: dict[str, cv2.VideoWriter] = {}
-        self._depth: dict[str, list[np.ndarray]] = {c: [] for c in self.depth_cameras}
+        self._depth_raw = {c: self._tmp / f".depth-{i}.f16" for i, c in enumerate(self.depth_cameras)}
         self._stats = {
             STATE_KEY: _RunningStats(len(self.state_names)),
             ACTION_KEY: _RunningStats(len(self.action_names)),
@@ -380,6 +384,17 @@ class LeRobotWriter:
             "meta/episodes/chunk_index": 0,
             "meta/episodes/file_index": 0,
         }
+        cols: dict[str, pa.Array] = {}
+        state = np.stack(ep.state) if self.state_names else np.zeros((n, 0), np.float32)
+        action = np.stack(ep.action)
+        if self.state_names:
+            cols[STATE_KEY] = _vector_column(state)
+        cols[ACTION_KEY] = _vector_column(action)
+        cols["timestamp"] = pa.array(np.arange(n, dtype=np.float32) / np.float32(self.fps))
+        cols["frame_index"] = pa.array(np.arange(n, dtype=np.int64))
+        cols["episode_index"] = pa.array(np.full(n, e_idx, dtype=np.int64))
+        cols["index"] = pa.array(np.arange(from_index, from_index + n, dtype=np.int64))
+        cols["task_index"] = pa.array(task_idx)
         for c in self.cameras:
             key = IMAGE_PREFIX + c
             frames = ep.images[c]
@@ -397,25 +412,20 @@ class LeRobotWriter:
                     }
                 )
             else:
+                pngs = []
                 for img in frames:
                     ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                     if not ok:
                         raise DatasetError(f"save_episode: PNG encoding failed for camera {c!r}")
-                    self._png_rows[c].append(buf.tobytes())
+                    pngs.append({"bytes": buf.tobytes(), "path": None})
+                cols[key] = pa.array(pngs, _IMAGE_TYPE)
+        self._write_rows(pa.table(cols))
         for c in self.depth_cameras:
-            self._depth[c].extend(ep.depth[c])
-        state = np.stack(ep.state) if self.state_names else np.zeros((n, 0), np.float32)
-        action = np.stack(ep.action)
+            with open(self._depth_raw[c], "ab") as f:
+                f.write(np.ascontiguousarray(np.stack(ep.depth[c]), dtype=np.float16).tobytes())
         if self.state_names:
             self._stats[STATE_KEY].update(state)
         self._stats[ACTION_KEY].update(action)
-        self._rows[STATE_KEY].append(state)
-        self._rows[ACTION_KEY].append(action)
-        self._rows["timestamp"].append(np.arange(n, dtype=np.float32) / np.float32(self.fps))
-        self._rows["frame_index"].append(np.arange(n, dtype=np.int64))
-        self._rows["episode_index"].append(np.full(n, e_idx, dtype=np.int64))
-        self._rows["index"].append(np.arange(from_index, from_index + n, dtype=np.int64))
-        self._rows["task_index"].append(task_idx)
         self._episodes.append(row)
         self._frames += n
         self._episode = _Episode()
@@ -435,12 +445,12 @@ class LeRobotWriter:
         for w in self._writers.values():
             w.release()
         self._writers.clear()
-        self._write_data()
+        assert self._data is not None  # opened by the first save_episode
+        self._data.close()
+        self._data = None
         self._write_meta()
         for c in self.depth_cameras:
-            path = self._tmp / DEPTH_PATH.format(video_key=IMAGE_PREFIX + c, chunk_index=0, file_index=0)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(path, np.stack(self._depth[c]))
+            self._write_depth(c)
         if self.root.exists():  # only with overwrite=True (checked in __init__)
             old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
             os.replace(self.root, old)
@@ -456,6 +466,9 @@ class LeRobotWriter:
         for w in self._writers.values():
             w.release()
         self._writers.clear()
+        if self._data is not None:
+            self._data.close()
+            self._data = None
         shutil.rmtree(self._tmp, ignore_errors=True)
         self._closed = True
 
@@ -488,22 +501,27 @@ class LeRobotWriter:
             self._writers[cam] = writer
         return self._writers[cam]
 
-    def _write_data(self) -> None:
-        cols: dict[str, pa.Array] = {}
-        if self.state_names:
-            cols[STATE_KEY] = _vector_column(np.concatenate(self._rows[STATE_KEY]))
-        cols[ACTION_KEY] = _vector_column(np.concatenate(self._rows[ACTION_KEY]))
-        for k in INDEX_COLUMNS:
-            cols[k] = pa.array(np.concatenate(self._rows[k]))
-        if not self.video:
-            img_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-            for c in self.cameras:
-                cols[IMAGE_PREFIX + c] = pa.array(
-                    [{"bytes": b, "path": None} for b in self._png_rows[c]], img_type
-                )
-        path = self._tmp / DATA_PATH.format(chunk_index=0, file_index=0)
+    def _write_rows(self, table: pa.Table) -> None:
+        """Append one episode's rows to the data parquet (PNG datasets: row groups of IMAGE_ROW_GROUP_ROWS)."""
+        if self._data is None:
+            path = self._tmp / DATA_PATH.format(chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._data = pq.ParquetWriter(path, table.schema)
+        self._data.write_table(table, row_group_size=None if self.video else IMAGE_ROW_GROUP_ROWS)
+
+    def _write_depth(self, cam: str) -> None:
+        """The raw float16 maps saved episode by episode -> one (N, H, W) ``.npy``, copied in slices."""
+        h, w = self.sizes[cam]
+        path = self._tmp / DEPTH_PATH.format(video_key=IMAGE_PREFIX + cam, chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(cols), path, row_group_size=None if self.video else IMAGE_ROW_GROUP_ROWS)
+        raw = np.memmap(self._depth_raw[cam], dtype=np.float16, mode="r", shape=(self._frames, h, w))
+        out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float16, shape=(self._frames, h, w))
+        step = max(1, (64 << 20) // (2 * h * w))  # 64 MiB at a time
+        for i in range(0, self._frames, step):
+            out[i : i + step] = raw[i : i + step]
+        out.flush()
+        del out, raw
+        self._depth_raw[cam].unlink()
 
     def _features(self) -> dict[str, Any]:
         feats: dict[str, Any] = {}
