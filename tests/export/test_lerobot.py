@@ -532,6 +532,36 @@ def test_recording_holds_one_episode_in_memory_not_the_dataset(tmp_path):
     assert ds.num_frames == n_eps * n and not list(root.rglob(".depth-*"))
 
 
+def test_depth_rows_are_read_across_files_at_the_stored_precision(tmp_path):
+    """``depth(camera, rows, dtype)`` reads only the rows asked for, from every depth file in order, and a
+    broken depth file is a DatasetError naming it (depth pretraining used to hold all of it as float32)."""
+    rng = np.random.default_rng(8)
+    depth = rng.uniform(0.2, 2.0, (30, 16, 20)).astype(np.float16)
+    root = tmp_path / "ds"
+    with LeRobotWriter(
+        root, 30, "koch", ["front"], (16, 20), NAMES, NAMES, video=False, depth_cameras=["front"]
+    ) as w:
+        for t in range(30):
+            img = np.zeros((16, 20, 3), np.uint8)
+            w.add_frame({"front": img}, np.zeros(6), np.zeros(6), "pick", depth={"front": depth[t]})
+            if t in (11, 29):
+                w.save_episode()
+    first = root / "depth/observation.images.front/chunk-000/file-000.npy"
+    np.save(first, depth[:12])  # the same maps in two files, as a longer recording would roll over
+    np.save(first.with_name("file-001.npy"), depth[12:])
+    ds = LeRobotDataset(root)
+    rows = [29, 0, 11, 12, 12]
+    got = ds.depth("front", rows, dtype=np.float16)
+    assert got.dtype == np.float16 and got.shape == (5, 16, 20)
+    np.testing.assert_array_equal(got, depth[rows])
+    np.testing.assert_array_equal(ds.depth("front"), depth.astype(np.float32))
+    with pytest.raises(DatasetError, match=r"rows must lie in \[0, 30\)"):
+        ds.depth("front", [3, 30])
+    first.write_bytes(b"not an npy file")
+    with pytest.raises(DatasetError, match=r"file-000\.npy.*not a readable \.npy"):
+        ds.depth("front")
+
+
 def test_image_frames_land_on_their_index_rows_across_files_and_row_groups(tmp_path):
     """Data files from elsewhere: rows in any order, spread over several files and row groups; each decoded frame
     goes to the row of its ``index`` column, and a missing frame is reported by that index."""

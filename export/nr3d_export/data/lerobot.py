@@ -810,18 +810,42 @@ class LeRobotDataset:
         distinct, where = np.unique(idx, return_inverse=True)  # a row asked twice is decoded once
         return self._decode(camera, size, distinct.tolist())[where]
 
-    def depth(self, camera: str) -> np.ndarray:
-        """Ground-truth depth (metres) of ``camera`` as float32 (N, H, W), when the dataset recorded it."""
+    def depth(
+        self, camera: str, rows: np.ndarray | Sequence[int] | None = None, dtype: Any = np.float32
+    ) -> np.ndarray:
+        """Ground-truth depth (metres) of ``camera`` as (N, H, W) ``dtype``, when the dataset recorded it.
+
+        ``rows``: global frame indices to read (default: all). The files are memory-mapped, so only those rows
+        are read and converted; ``dtype=np.float16`` keeps them at the stored precision (half the memory)."""
         if camera not in self.depth_cameras:
             raise DatasetError(f"dataset {str(self.root)!r} has no depth for camera {camera!r}")
         tmpl = self.info["nr3d"]["depth"].get("path", DEPTH_PATH)
         files = sorted((self.root / "depth" / (IMAGE_PREFIX + camera)).glob("chunk-*/file-*.npy"))
         if not files:
             raise DatasetError(f"depth files for {camera!r} are missing (expected {tmpl!r})")
-        d = np.concatenate([np.load(f) for f in files]).astype(np.float32)
-        if d.shape[0] != self.num_frames:
-            raise DatasetError(f"depth for {camera!r} has {d.shape[0]} frames; expected {self.num_frames}")
-        return d
+        maps = []
+        for f in files:
+            try:
+                m = np.load(f, mmap_mode="r")
+            except ValueError as e:
+                raise DatasetError(f"depth file {str(f)!r} is not a readable .npy array: {e}") from e
+            if m.ndim != 3 or (maps and m.shape[1:] != maps[0].shape[1:]):
+                raise DatasetError(f"depth file {str(f)!r} holds shape {m.shape}; expected (frames, H, W)")
+            maps.append(m)
+        total = sum(m.shape[0] for m in maps)
+        if total != self.num_frames:
+            raise DatasetError(f"depth for {camera!r} has {total} frames; expected {self.num_frames}")
+        idx = np.arange(total) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= total):
+            raise DatasetError(f"depth rows must lie in [0, {total}); got {idx.min()}..{idx.max()}")
+        out = np.empty((idx.size, *maps[0].shape[1:]), dtype=dtype)
+        starts = np.cumsum([0] + [m.shape[0] for m in maps])
+        which = np.searchsorted(starts, idx, side="right") - 1  # the file each row is in
+        for i, m in enumerate(maps):
+            sel = np.flatnonzero(which == i)
+            if sel.size:
+                out[sel] = m[idx[sel] - starts[i]]
+        return out
 
     # -- loading ----------------------------------------------------------------------------------------
     def _load_tables(self, s_dim: int, a_dim: int) -> None:

@@ -197,15 +197,22 @@ class DepthPairs:
         H, W = cfg.image_size
         eps = range(ds.num_episodes) if episodes is None else episodes
         rows = np.concatenate([np.arange(ds.episodes[e].from_index, ds.episodes[e].to_index) for e in eps])
-        depth = []
-        for c in cams:
-            # nearest neighbour: averaging depth across an object's edge would invent points in mid-air
-            d = ds.depth(c)[rows]
-            depth.append(np.stack([cv2.resize(x, (W, H), interpolation=cv2.INTER_NEAREST) for x in d]))
+        # held at the stored float16 (half of float32; 10466 frames x 2 cameras at 96x128: 0.5 GB), one batch
+        # at a time converted to float32
+        depth = np.empty((len(cams) * len(rows), H, W), np.float16)
+        for j, c in enumerate(cams):
+            d = ds.depth(c, rows, dtype=np.float16)
+            out = depth[j * len(rows) : (j + 1) * len(rows)]
+            if d.shape[1:] == (H, W):
+                out[:] = d
+            else:  # nearest neighbour: averaging depth across an object's edge would invent points in mid-air
+                for k, x in enumerate(d):
+                    out[k] = cv2.resize(x.astype(np.float32), (W, H), interpolation=cv2.INTER_NEAREST)
+            del d
         # pair k is row rows[k % R] of camera k // R: the images are the reader's shared arrays, not a copy
         self.images = shared_images(ds, cams, (H, W))  # per camera (N_all, H, W, 3)
         self.rows = torch.from_numpy(rows)  # (R,)
-        self.depth = torch.from_numpy(np.concatenate(depth)).float()  # (M, H, W), M = cameras * R
+        self.depth = torch.from_numpy(depth)  # (M, H, W) float16, M = cameras * R
         self.batch_size, self.batches_per_pass = batch_size, batches_per_pass
         self._gen = torch.Generator().manual_seed(seed)
 
@@ -219,4 +226,4 @@ class DepthPairs:
             ks = torch.randint(len(self), (self.batch_size,), generator=self._gen)
             cams, rows = (ks // n_rows).tolist(), self.rows[ks % n_rows].tolist()
             images = torch.stack([self.images[c][r] for c, r in zip(cams, rows, strict=True)])  # (B, H, W, 3)
-            yield {"images": images, "depth": self.depth[ks]}
+            yield {"images": images, "depth": self.depth[ks].float()}
