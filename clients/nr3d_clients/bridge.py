@@ -159,6 +159,7 @@ class Bridge:
         self._last_tick: float | None = None
         self._warned_no_registers = False
         self._logged_timeouts = False
+        self._logged_limits = False
         self.rejected_targets = 0
         self.last_rejection = ""
         self.limit_events = {"range": 0, "step": 0, "velocity": 0, "torque": 0}
@@ -449,6 +450,11 @@ class Bridge:
                 + ". Set p_max/v_max/t_max in the arm config to the motor's values (or the registers with the"
                 " vendor's tool); nothing was enabled"
             )
+        level = logging.DEBUG if self._logged_limits else logging.INFO  # once, not every episode's start
+        self._logged_limits = True
+        log.log(
+            level, "motors' P/V/T_MAX registers (RID 21-23) match the config on %d motor(s)", len(capable)
+        )
 
     def _set_can_timeouts(self) -> None:
         """Write ``can_timeout_s`` into every motor's own CAN timeout (Damiao RID 9) and check each echo.
