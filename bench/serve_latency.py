@@ -250,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rss-requests", type=int, default=10_000)
     ap.add_argument("--max-batch", type=int, default=8)
     ap.add_argument("--window-ms", type=float, default=1.0)
+    ap.add_argument("--concurrent-runs", type=int, default=1, help="NR3D_CONCURRENT_RUNS of the service")
     ap.add_argument(
         "--replicas",
         type=int,
@@ -311,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         "OMP_NUM_THREADS": str(args.threads),
         "NR3D_MAX_BATCH": str(args.max_batch),
         "NR3D_BATCH_WINDOW_MS": str(args.window_ms),
+        "NR3D_CONCURRENT_RUNS": str(args.concurrent_runs),
         "NR3D_MAX_FRAME_AGE_MS": "0",
     }
     names = [f"r{i}" for i in range(args.robots)]
@@ -435,6 +437,7 @@ def main(argv: list[str] | None = None) -> int:
                 "http_overhead_ms_p50": round(pct([e - i for e, i in zip(h_e2e, h_inf, strict=True)], 50), 3),
                 "robots": len(pols),
                 "replicas": args.replicas,
+                "concurrent_runs": args.concurrent_runs,
                 "sequential_fps": round(seq_fps, 2),
                 "batched_fps": round(batched_fps, 2),
                 "batched_over_sequential": round(batched_fps / seq_fps, 3),

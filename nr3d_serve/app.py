@@ -75,6 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             max_image_pixels=s.max_image_pixels,
             on_batch=m.observe_batch,
             providers=s.providers,
+            concurrent_runs=s.concurrent_runs,
         )
         m.model_loaded.set(1)
         log.info("policy %s loaded from %s", service.policy.spec.model_id, service.policy.path)

@@ -204,19 +204,25 @@ class _Request:
 class Batcher:
     """Fuses requests that are already waiting into one run.
 
-    A request that finds the runtime idle runs at once on the caller's thread: no window, and no hand-off to
-    another thread (each costs about a millisecond on a loaded 2-core machine). Requests that arrive while a
-    run is in progress queue up; the dedicated batching thread then takes all of them (up to ``max_batch``)
+    A request that finds a free run slot runs at once on the caller's thread: no window, and no hand-off to
+    another thread (each costs about a millisecond on a loaded 2-core machine). Requests that arrive while
+    every slot is busy queue up; the dedicated batching thread then takes all of them (up to ``max_batch``)
     and, since others are evidently arriving, waits up to ``window_s`` for more before running them together.
-    At most one run is in progress at a time (onnxruntime already uses every intra-op thread for it).
+    At most ``concurrent_runs`` runs are in progress at a time: 1 by default (onnxruntime already uses every
+    intra-op thread for it); more lets single-threaded runs of a small graph use several cores at once.
     """
 
-    def __init__(self, run_batch: Any, max_batch: int, window_s: float, on_batch: Any = None) -> None:
+    def __init__(
+        self, run_batch: Any, max_batch: int, window_s: float, on_batch: Any = None, concurrent_runs: int = 1
+    ) -> None:
+        if concurrent_runs < 1:
+            raise ConfigError(f"concurrent_runs={concurrent_runs!r} must be at least 1")
         self._run_batch = run_batch  # (list[_Request]) -> (B, T, A)
         self._max_batch, self._window_s, self._on_batch = max_batch, window_s, on_batch
+        self._slots = int(concurrent_runs)
         self._cv = threading.Condition()
         self._queue: deque[_Request] = deque()
-        self._running = False  # a run (inline or on the thread) is in progress
+        self._running = 0  # runs (inline or on the thread) in progress
         self._closed = False
         self._thread = threading.Thread(target=self._loop, name="nr3d-batcher", daemon=True)
         self._thread.start()
@@ -225,9 +231,9 @@ class Batcher:
         with self._cv:
             if self._closed:
                 raise Nr3dError("the policy runtime is closed")
-            inline = not self._running and not self._queue
+            inline = self._running < self._slots and not self._queue
             if inline:
-                self._running = True
+                self._running += 1
             else:
                 self._queue.append(req)
                 self._cv.notify_all()
@@ -236,7 +242,7 @@ class Batcher:
                 self._run([req])
             finally:
                 with self._cv:
-                    self._running = False
+                    self._running -= 1
                     if self._queue:  # requests that queued meanwhile go to the batching thread
                         self._cv.notify_all()  # (only then: waking it for nothing costs a GIL hand-off)
         return req.future
@@ -253,11 +259,11 @@ class Batcher:
     def _loop(self) -> None:
         while True:
             with self._cv:
-                while not self._closed and (self._running or not self._queue):
+                while not self._closed and (self._running >= self._slots or not self._queue):
                     self._cv.wait()
                 if self._closed:
                     return
-                self._running = True
+                self._running += 1
                 batch = [self._queue.popleft() for _ in range(min(self._max_batch, len(self._queue)))]
                 if len(batch) > 1 and self._window_s > 0:
                     deadline = time.perf_counter() + self._window_s
@@ -273,7 +279,7 @@ class Batcher:
                 self._run(batch)
             finally:
                 with self._cv:
-                    self._running = False
+                    self._running -= 1
 
     def _run(self, batch: list[_Request]) -> None:
         t0 = time.perf_counter()
@@ -325,6 +331,7 @@ class OnnxPolicy:
         max_image_pixels: int = 4096 * 4096,
         on_batch: Any = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
+        concurrent_runs: int = 1,
     ) -> None:
         import onnxruntime as ort  # the service's one heavy import, here rather than at module level
 
@@ -362,8 +369,11 @@ class OnnxPolicy:
         self.max_image_pixels = max_image_pixels
         self._seed = seed
         self._rng = np.random.default_rng(seed)
+        self._rng_lock = threading.Lock()  # concurrent runs draw their noise one at a time
         self._default_k = self._default_intrinsics()
-        self._batcher = Batcher(self._run_batch, max_batch, batch_window_ms / 1e3, on_batch)
+        self._batcher = Batcher(
+            self._run_batch, max_batch, batch_window_ms / 1e3, on_batch, concurrent_runs=concurrent_runs
+        )
 
     # -- set-up checks
     def _check_graph(self) -> None:
@@ -531,7 +541,8 @@ class OnnxPolicy:
             feeds["state"] = np.stack([r.state for r in batch])  # (B, S)
         if self.has_noise:
             shape = (len(batch), self.spec.chunk_size, self.spec.action_dim)
-            feeds["noise"] = self._rng.standard_normal(shape, dtype=np.float32)  # x_T ~ N(0, I)
+            with self._rng_lock:
+                feeds["noise"] = self._rng.standard_normal(shape, dtype=np.float32)  # x_T ~ N(0, I)
         (out,) = self._sess.run(["actions"], feeds)
         out = np.asarray(out, dtype=np.float32)  # (B, T, A)
         if out.shape != (len(batch), self.spec.chunk_size, self.spec.action_dim):

@@ -63,6 +63,13 @@ class Settings(BaseSettings):
         le=100.0,
         description="when requests are already waiting, wait at most this long for more (a lone request never waits)",
     )
+    concurrent_runs: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="onnxruntime runs in progress at once; more than 1 lets a small graph on NR3D_THREADS=1 use"
+        " several cores for several robots (batching starts once every run slot is busy)",
+    )
 
     # --- input limits
     max_body_bytes: int = Field(16 << 20, ge=1024, description="largest HTTP body or Zenoh message accepted")

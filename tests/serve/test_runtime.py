@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import platform
 import struct
+import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -151,6 +152,74 @@ def test_concurrent_requests_are_batched_and_match_single_answers(models: dict[s
             np.testing.assert_allclose(t.actions, s, rtol=1e-5, atol=1e-5)
     finally:
         pol.close()
+
+
+@pytest.mark.parametrize("slots", [1, 2, 3])
+def test_concurrent_runs_lets_that_many_runs_overlap_and_batches_the_rest(slots: int) -> None:
+    """With ``concurrent_runs=N`` up to N requests run at once, each on its caller's thread; a request that
+    finds every slot busy waits and is batched with others arriving meanwhile."""
+    import threading
+
+    from nr3d_serve.runtime import Batcher, _Request
+
+    gate, lock = threading.Event(), threading.Lock()
+    inside, peak, sizes = [0], [0], []
+
+    def run_batch(batch: list) -> np.ndarray:
+        with lock:
+            inside[0] += 1
+            peak[0] = max(peak[0], inside[0])
+            sizes.append(len(batch))
+        gate.wait(5.0)  # hold the slot until every request has been submitted
+        with lock:
+            inside[0] -= 1
+        return np.zeros((len(batch), 1, 1), np.float32)
+
+    b = Batcher(run_batch, max_batch=8, window_s=0.0, concurrent_runs=slots)
+    try:
+        futures: list = []
+
+        def submit() -> None:
+            futures.append(b.submit(_Request(None, None, None, Future(), time.perf_counter())))
+
+        threads = [threading.Thread(target=submit) for _ in range(slots + 3)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and inside[0] < slots:
+            time.sleep(0.005)
+        time.sleep(0.05)  # the others have queued behind the busy slots
+        assert inside[0] == slots  # exactly N runs in progress, no more
+        gate.set()
+        for t in threads:
+            t.join(5.0)
+        assert len(futures) == slots + 3 and all(f.result(5.0)[0].shape == (1, 1) for f in futures)
+        assert peak[0] == slots
+        assert sum(sizes) == slots + 3 and max(sizes) > 1  # the 3 that waited were batched
+    finally:
+        gate.set()
+        b.close()
+
+
+def test_concurrent_runs_answer_like_single_runs(models: dict[str, Path]) -> None:
+    obs = [
+        Observation(
+            {c: rgb(10 * i + j, 48, 64) for j, c in enumerate(CAMS)},
+            np.full(6, float(i)),
+            {c: intrinsics_from_fov(48, 64, 60) for c in CAMS},
+            seq=i,
+        )
+        for i in range(12)
+    ]
+    with OnnxPolicyCtx(models["act"], threads=1) as one:
+        single = [one.infer(o).actions for o in obs]
+    with OnnxPolicyCtx(models["act"], threads=1, concurrent_runs=2) as two, ThreadPoolExecutor(12) as ex:
+        together = list(ex.map(two.infer, obs))
+    for o, s_, t in zip(obs, single, together, strict=True):
+        assert t.seq == o.seq
+        np.testing.assert_allclose(t.actions, s_, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ConfigError, match="concurrent_runs=0 must be at least 1"):
+        OnnxPolicy(models["act"], concurrent_runs=0)
 
 
 def test_diffusion_noise_is_drawn_seeded_and_reset_restarts_it(models: dict[str, Path]) -> None:
@@ -302,8 +371,8 @@ def test_settings_are_validated_with_the_variable_named(
 
 
 class OnnxPolicyCtx:
-    def __init__(self, path: Path) -> None:
-        self.pol = OnnxPolicy(path, threads=1)
+    def __init__(self, path: Path, **kw: object) -> None:
+        self.pol = OnnxPolicy(path, **{"threads": 1, **kw})  # type: ignore[arg-type]
 
     def __enter__(self) -> OnnxPolicy:
         return self.pol
