@@ -29,7 +29,10 @@ from nr3d_export.onnx_graph import count_flops
 from nr3d_export.onnx_verify import make_session
 from nr3d_export.quantize import DEFAULT_RECIPE, SENSITIVE_PATTERNS, Int8Recipe, action_error, quantize
 
-_QDQ_S8 = {"quant_format": "qdq", "activation": "s8"}
+# The study's recipes are named for full-range (8-bit) weights unless the name says 7-bit ("_rr",
+# "reduce_range"): they set reduce_range=False explicitly, since Int8Recipe's default is 7-bit.
+_QDQ_S8 = {"quant_format": "qdq", "activation": "s8", "reduce_range": False}
+_QDQ_U8 = {"quant_format": "qdq", "reduce_range": False}
 STUDY: tuple[Int8Recipe, ...] = (
     # the naive pass the issue warns about: every op, per-tensor, s8 activations, no exclusions, no pre-processing
     Int8Recipe(
@@ -47,15 +50,15 @@ STUDY: tuple[Int8Recipe, ...] = (
         "qdq_cmg_pc_s8_no_depthnet", exclude_patterns=(r"/depth_net/", *SENSITIVE_PATTERNS), **_QDQ_S8
     ),
     Int8Recipe("qdq_conv_only_pc_s8", op_types=("Conv",), **_QDQ_S8),
-    Int8Recipe("qdq_cmg_pc_u8", quant_format="qdq"),
-    Int8Recipe("qdq_cmg_pc_u8_noexcl", quant_format="qdq", exclude_patterns=()),
+    Int8Recipe("qdq_cmg_pc_u8", **_QDQ_U8),
+    Int8Recipe("qdq_cmg_pc_u8_noexcl", exclude_patterns=(), **_QDQ_U8),
     Int8Recipe("qdq_cmg_pc_u8_reduce_range", quant_format="qdq", reduce_range=True),
-    Int8Recipe("qdq_cmg_pertensor_u8", quant_format="qdq", per_channel=False),
-    Int8Recipe("qdq_all_ops_pc_u8", quant_format="qdq", op_types=None),
-    Int8Recipe("qdq_cmg_pc_u8_no_preprocess", quant_format="qdq", preprocess=False),
+    Int8Recipe("qdq_cmg_pertensor_u8", per_channel=False, **_QDQ_U8),
+    Int8Recipe("qdq_all_ops_pc_u8", op_types=None, **_QDQ_U8),
+    Int8Recipe("qdq_cmg_pc_u8_no_preprocess", preprocess=False, **_QDQ_U8),
     DEFAULT_RECIPE,  # qop_cmg_pc_u8_rr: 7-bit weights
     Int8Recipe("qop_cmg_pc_u8", reduce_range=False),  # full-range weights: saturates without VNNI
-    Int8Recipe("qop_all_ops_pc_u8", op_types=None),
+    Int8Recipe("qop_all_ops_pc_u8", op_types=None, reduce_range=False),
     Int8Recipe("qop_conv_only_pc_u8_rr", op_types=("Conv",)),  # the transformer's MatMul/Gemm stay fp32
 )
 

@@ -734,6 +734,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ConfigError(
                     "--config cannot be combined with --resume (the checkpoint holds the config)"
                 )
+            # pretraining happens before step 1 only: skipping it silently would mislead
+            if args.depth_pretrain_steps:
+                raise ConfigError(
+                    f"--depth-pretrain-steps {args.depth_pretrain_steps} cannot be combined with --resume: the depth"
+                    " net is pretrained once, before the first training step of a new run"
+                )
         else:
             name = args.config or "tiny"
             cfg = get_config(name)

@@ -391,7 +391,13 @@ def parse_size(text: str) -> tuple[int, int]:
 def sim_frame(task: str, seed: int, camera: str, size: tuple[int, int]) -> tuple[np.ndarray, ...]:
     """RGB, metric z-depth and exact intrinsics of the simulator right after ``reset(task, seed)``."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from nr3d_clients.sim.env import KochSim
+    try:
+        from nr3d_clients.sim.env import KochSim
+    except ImportError as e:  # the training install has no simulator (mujoco)
+        raise ConfigError(
+            f"rendering a simulator frame needs the simulator ({e}): pip install '.[sim]', or visualise a"
+            " frame of your own with --image RGB.png --depth DEPTH.npy"
+        ) from e
 
     sim = KochSim(task, image_size=size, seed=seed)
     try:

@@ -105,6 +105,22 @@ def test_ply_round_trip_both_formats(tmp_path) -> None:
         np.testing.assert_array_equal(c2, col)
 
 
+def test_without_the_simulator_the_sim_frame_is_a_clear_error(tmp_path) -> None:
+    """A training install (no mujoco): the default sim frame says what to install or pass, no traceback."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['mujoco'] = None\n"  # as if MuJoCo were not installed
+        "from nr3d_export.viz import main\n"
+        f"sys.exit(main(['--out', {str(tmp_path / 'viz')!r}]))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "pip install '.[sim]'" in r.stderr and "--image RGB.png --depth DEPTH.npy" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "viz").exists()
+
+
 def test_cli_on_a_sim_frame_writes_clouds_figures_and_metrics(tmp_path, capsys) -> None:
     out = tmp_path / "viz"
     rc = viz.main(
