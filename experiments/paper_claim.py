@@ -665,11 +665,13 @@ def plot(
     fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     labelled: set[str] = set()
+    drawn: set[int] = set()  # episodes behind each bar drawn
     for i, t in enumerate(tasks):
         present = [(j, key, label) for j, (key, label) in enumerate(series) if (t, key) in results]
         width = 0.8 / max(1, len(present))
         for n, (j, key, label) in enumerate(present):  # bars of one task side by side, centred on its tick
             r = results[(t, key)]
+            drawn.add(r["episodes"])
             lo, hi = wilson(r["successes"], r["episodes"])
             x = i + (n - (len(present) - 1) / 2) * width
             rate = r["success_rate"]
@@ -686,8 +688,9 @@ def plot(
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (eval split)")
-    n = max(r["episodes"] for r in results.values())
-    ax.set_title(f"Closed-loop success, {n} unseen positions per bar (95% Wilson CI)", fontsize=8)
+    ns = sorted(drawn)
+    more = f" ({', '.join(map(str, ns[1:]))} where training seeds are pooled)" if len(ns) > 1 else ""
+    ax.set_title(f"Closed-loop success, {ns[0]} unseen positions per bar{more} (95% Wilson CI)", fontsize=8)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
@@ -750,6 +753,7 @@ def longer_section(
             f"| **mean** ({len(complete)} task{'s' if len(complete) > 1 else ''}) | | **{mf:.2f}** | **{mb:.2f}** | **{mf - mb:+.2f}** | |"
         )
     # the same steps with other training seeds (``<longer>_seed*`` trees), and every seed's episodes pooled
+    pooled_rates: dict[str, tuple[float, float]] = {}
     for t in complete:
         pairs = [(train_seed(longer, t), results2[(t, "fused")], results2[(t, "2d")])]
         for tree, res in seeded.items():
@@ -767,6 +771,13 @@ def longer_section(
                 f"| {t}, **pooled** (seeds {seeds}) | | {fmt(f)} | {fmt(b)} |"
                 f" {f['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(f, b):.1f}) | |"
             )
+            pooled_rates[t] = (f["success_rate"], b["success_rate"])
+    if len(pooled_rates) > 1 and len(pooled_rates) == len(complete):
+        mf = float(np.mean([v[0] for v in pooled_rates.values()]))
+        mb = float(np.mean([v[1] for v in pooled_rates.values()]))
+        lines.append(
+            f"| **mean** ({len(complete)} tasks, pooled seeds) | | **{mf:.3f}** | **{mb:.3f}** | **{mf - mb:+.3f}** | |"
+        )
     lines += int8_lines(results2, tasks)
     entries = Log(longer).entries
     out = [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
@@ -887,13 +898,20 @@ def report(
             f"(or pass --records); {rel(doc)} left as it is"
         )
     results2 = load_results(longer) if longer is not None else {}
+    # the longer runs' bars pool every training seed trained as long (``<longer>_seed*`` trees)
+    longer_seeded = (
+        [load_results(p) for p in sorted(longer.parent.glob(f"{longer.name}_seed*"))] if longer else []
+    )
     extra: list[tuple[str, str]] = []
     merged = dict(results)
     for (t, k), r in sorted(results2.items(), key=lambda x: x[0][1] != "fused"):  # fused bars first
         if k in ("fused", "2d"):
+            assert longer is not None
             steps = trained_steps(longer, t, k)
-            merged[(t, f"longer:{k}")] = r
-            label = f"{'NoReal3D (add)' if k == 'fused' else '2D only'}, {steps} steps"
+            runs = [r, *(res[(t, k)] for res in longer_seeded if (t, k) in res)]
+            merged[(t, f"longer:{k}")] = pooled(runs) if len(runs) > 1 else r
+            seeds = f", {len(runs)} training seeds pooled" if len(runs) > 1 else ""
+            label = f"{'NoReal3D (add)' if k == 'fused' else '2D only'}, {steps} steps{seeds}"
             if (f"longer:{k}", label) not in extra:
                 extra.append((f"longer:{k}", label))
     order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "phases", "ship")
