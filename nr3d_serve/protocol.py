@@ -329,9 +329,18 @@ def decode_actions(buf: bytes | bytearray | memoryview) -> tuple[ActionChunk, di
 
 def encode_error(err: ErrorMessage) -> bytes:
     header = {"type": "error", "code": err.code, "message": err.message, "robot_id": err.robot_id}
-    if err.seq is not None:
-        header["seq"] = int(err.seq)
+    if _usable_seq(err.seq):  # an error always gets through: an unusable seq is left out, not refused
+        header["seq"] = int(err.seq)  # type: ignore[arg-type]
     return _pack(KIND_ERROR, header, [])
+
+
+def _usable_seq(seq: Any) -> bool:
+    """An integer (not a bool) that fits int64."""
+    return (
+        isinstance(seq, (int, np.integer))
+        and not isinstance(seq, (bool, np.bool_))
+        and INT64_MIN <= int(seq) <= INT64_MAX
+    )
 
 
 def _error_from_header(h: dict[str, Any]) -> ErrorMessage:
@@ -339,9 +348,7 @@ def _error_from_header(h: dict[str, Any]) -> ErrorMessage:
     return ErrorMessage(
         code=str(h.get("code", "unknown")),
         message=str(h.get("message", "")),
-        seq=seq
-        if isinstance(seq, int) and not isinstance(seq, bool) and INT64_MIN <= seq <= INT64_MAX
-        else None,
+        seq=seq if isinstance(seq, int) and _usable_seq(seq) else None,
         robot_id=str(h.get("robot_id", "")),
     )
 

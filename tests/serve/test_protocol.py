@@ -80,6 +80,18 @@ def test_actions_error_joints_round_trip() -> None:
     np.testing.assert_array_equal(k.velocities, [0.0, -1.0])
 
 
+@pytest.mark.parametrize("seq", [2**63, -(2**63) - 1, True, 1.5, "7"])
+def test_an_error_with_an_unusable_seq_is_still_sent_without_it(seq: object) -> None:
+    """A C++ peer reads every seq as int64: an error message leaves out a seq that is not one, rather than
+    writing an integer it cannot read (or refusing to report the error at all)."""
+    raw = encode_error(ErrorMessage("internal", "boom", seq=seq, robot_id="arm1"))  # type: ignore[arg-type]
+    header = json.loads(raw[12 : 12 + struct.unpack_from("<I", raw, 8)[0]])
+    assert "seq" not in header and header["code"] == "internal"
+    e = decode_error(raw)
+    assert (e.code, e.message, e.seq) == ("internal", "boom", None)
+    assert decode_error(encode_error(ErrorMessage("stale", "old", seq=np.int64(2**62)))).seq == 2**62
+
+
 def test_decode_actions_of_an_error_message_raises_with_its_text() -> None:
     with pytest.raises(ProtocolError, match=r"bad_request.*no camera"):
         decode_actions(encode_error(ErrorMessage("bad_request", "no camera")))
