@@ -221,6 +221,7 @@ class Bridge:
                 "no reply from motor(s) "
                 + ", ".join(self._describe(n) for n in silent)
                 + f" within {self.config.start_timeout_s} s: check power, wiring, termination, ids and protocol"
+                + self._mode_diagnosis(silent)
             )
         fb = self._clear_comm_lost(fb)
         faulty = [f"{n!r} ({fb[n].status_name})" for n in self.names if n not in fb or fb[n].fault]
@@ -418,6 +419,25 @@ class Bridge:
                 " check the firmware supports register access on 0x7FF (or the protocol setting)"
             )
         return got
+
+    def _mode_diagnosis(self, silent: list[str]) -> str:
+        """Why motors that ignore MIT frames may still be there: a Damiao motor left in another control mode
+        (RID 10) answers register reads but listens for commands on other ids. '' when none says so."""
+        capable = [n for n in silent if get_protocol(self._mb.motors[n].protocol).has_registers]
+        if not capable:
+            return ""
+        modes = self._mb.read_registers(mit.RID_CTRL_MODE, capable, self.config.start_timeout_s / 3)
+        other = [
+            f"{n!r} reports control mode {modes[n]} ({mit.CTRL_MODES.get(modes[n], 'unknown')})"
+            for n in capable
+            if n in modes and modes[n] != mit.CTRL_MODE_MIT
+        ]
+        if not other:
+            return ""
+        return (
+            f". Register access answers: {'; '.join(other)}; the bridge drives MIT mode"
+            f" ({mit.CTRL_MODE_MIT}): switch the motor(s) to MIT mode with the vendor's tool"
+        )
 
     def _check_mit_limits(self) -> None:
         """Read every Damiao motor's P/V/T_MAX registers (RID 21-23) and refuse to go on when one differs from

@@ -344,6 +344,27 @@ def test_a_motor_that_never_answers_register_access_is_named_and_nothing_is_enab
         arm.bridge.tick()
 
 
+def test_a_motor_left_in_another_control_mode_is_diagnosed_not_just_reported_silent(arm):
+    # a Damiao motor in position-velocity mode (RID 10 = 2) ignores MIT frames on its id but still answers
+    # register access: the "no reply" error says so, instead of sending the user to check the wiring only
+    arm.bank.set_control_mode("wrist_flex", 2)
+    with pytest.raises(MotorError, match=r"no reply from motor\(s\) 'wrist_flex'") as e:
+        arm.bridge.start()
+    msg = str(e.value)
+    assert "'wrist_flex' reports control mode 2 (position-velocity)" in msg and "MIT mode (1)" in msg, msg
+    assert _no_enable_was_sent(arm) and arm.bridge.mode == "idle"
+    arm.bank.set_control_mode("wrist_flex", 1)  # switched back: the same bridge starts
+    arm.bridge.start()
+    assert arm.bridge.mode == "holding"
+
+
+def test_a_silent_motor_without_a_mode_answer_keeps_the_plain_message(arm):
+    arm.bank.set_silent("gripper")  # unplugged: nothing answers, registers included
+    with pytest.raises(MotorError, match="check power, wiring, termination, ids and protocol") as e:
+        arm.bridge.start()
+    assert "control mode" not in str(e.value)
+
+
 def test_a_motor_mapping_other_ranges_than_its_config_is_named_and_nothing_is_enabled():
     # elbow_flex's flash maps positions over +-pi (the bridge's config says +-12.5 rad): the same 16-bit field
     # means a position 4x smaller to it, so a hold command at 0.4 rad would pull it to 0.1 rad; gripper's

@@ -202,7 +202,10 @@ def test_can_timeout_register_reads_and_writes_change_the_timeout_at_once(rig):
 
 
 def test_other_registers_save_and_malformed_register_frames_get_no_reply(rig):
-    assert _register(rig, mit.register_read_request(1, 10)) is None  # RID 10 (control mode): not modelled
+    assert _register(rig, mit.register_read_request(1, 11)) is None  # RID 11 (damping): not modelled
+    # RID 10 (control mode) is modelled for reads: MIT, or what set_control_mode chose
+    assert _register(rig, mit.register_read_request(1, 10)) == mit.pack_register_reply(1, mit.OP_READ, 10, 1)
+    assert _register(rig, mit.register_write_request(1, 10, 2)) is None  # writes to it are not modelled
     assert _register(rig, bytes([1, 0, mit.OP_SAVE, 0, 0, 0, 0, 0])) is None  # save to flash: not modelled
     assert _register(rig, mit.register_write_request(1, 9, 5)[:6]) is None  # a short write is refused
     assert (

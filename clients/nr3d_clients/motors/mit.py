@@ -49,6 +49,11 @@ UINT32_MAX = 0xFFFFFFFF
 # reports STATUS_COMM_LOST. Counted in units of 50 µs (uint32); 0 disables it.
 RID_CAN_TIMEOUT = 9
 CAN_TIMEOUT_UNIT_S = 50e-6
+# RID 10: the control mode (uint32). The bridge drives MIT mode; in another mode a Damiao motor listens on other
+# ids (0x100 + id position-velocity, 0x200 + id velocity, 0x300 + id position-force) and ignores MIT frames.
+RID_CTRL_MODE = 10
+CTRL_MODE_MIT = 1
+CTRL_MODES = {1: "MIT", 2: "position-velocity", 3: "velocity", 4: "position-force"}
 # RID 21-23: the ranges the motor maps a frame's position, velocity and torque fields to (float32 bits in the
 # register's uint32). A motor whose registers disagree with the bridge's MitLimits reads every command at another
 # scale: a position of 1 rad encoded for +-12.5 rad means 0.25 rad to a motor mapping +-3.14.

@@ -12,7 +12,8 @@ Modelled firmware behaviour (the Damiao MIT-mode protocol, docs/bridge.md):
   timeout is register RID 9 (50 µs units): ``SimMotorConfig.can_timeout_s`` is its power-on value, and a
   register write (0x55, RID 9) on 0x7FF changes it at once, enabled or not; a read (0x33) reports it. Both
   are answered on the master id with [id_lo, id_hi, op, 9, value u32 LE]. A read of RID 21-23 reports the
-  motor's p_max / v_max / t_max (float32 bits), the ranges its frames use. Other registers, writes to RID 21-23
+  motor's p_max / v_max / t_max (float32 bits), the ranges its frames use, and of RID 10 its control mode
+  (MIT; set_control_mode puts it in another, where it ignores MIT frames). Other registers, writes to RID 21-23
   and save-to-flash (0xAA) are not modelled: ignored without a reply. Register frames do not count as commands
   for the timeout;
 - torque clamped to min(T_MAX, torque_limit); faults (inject_fault), silence (set_silent) and register
@@ -91,6 +92,7 @@ class _Motor:
     silent: bool = False
     registers_silent: bool = False  # firmware that ignores register access on 0x7FF (test hook)
     registers_read_only: bool = False  # firmware that answers writes but keeps its value (test hook)
+    control_mode: int = mit.CTRL_MODE_MIT  # RID 10; in another mode MIT frames are ignored (test hook)
     timeout_units: int = 0  # RID 9, the CAN timeout in 50 µs units (0 = off); set from the config at power-on
     frames: dict[str, int] = field(
         default_factory=lambda: {
@@ -161,7 +163,8 @@ class SimMotorBank:
                 reply = self._on_register(data)
             else:
                 m = self._by_id.get(msg.arbitration_id)
-                reply = None if m is None or m.silent else self._on_frame(m, data)
+                ignored = m is None or m.silent or m.control_mode != mit.CTRL_MODE_MIT
+                reply = None if ignored else self._on_frame(m, data)
         if reply is not None:
             try:
                 self.bus.send(reply)
@@ -202,12 +205,16 @@ class SimMotorBank:
         op = data[2]
         if op == mit.OP_REFRESH:
             return self._reply(m)
-        if op == mit.OP_READ and len(data) >= 4 and data[3] in _LIMIT_FIELDS:
+        if op == mit.OP_READ and len(data) >= 4 and data[3] in (*_LIMIT_FIELDS, mit.RID_CTRL_MODE):
             m.frames["register_read"] += 1
             if m.registers_silent:
                 return None
             rid = data[3]
-            held = mit.float_to_register(getattr(m.cfg, _LIMIT_FIELDS[rid]))
+            held = (
+                m.control_mode
+                if rid == mit.RID_CTRL_MODE
+                else mit.float_to_register(getattr(m.cfg, _LIMIT_FIELDS[rid]))
+            )
             value = mit.pack_register_reply(m.cfg.can_id, op, rid, held)
             return can.Message(arbitration_id=m.cfg.master_id, data=value, is_extended_id=False)
         if op not in (mit.OP_READ, mit.OP_WRITE) or len(data) < 4 or data[3] != mit.RID_CAN_TIMEOUT:
@@ -289,6 +296,12 @@ class SimMotorBank:
         """Make a motor ignore the bus entirely (unplugged, wrong id, or a look-alike protocol)."""
         with self._lock:
             self._motor(name).silent = silent
+
+    def set_control_mode(self, name: str, mode: int) -> None:
+        """Put a motor in another control mode (RID 10): it then ignores MIT frames on its id, as a Damiao motor
+        left in position-velocity mode by the vendor's tool does, but still answers register access."""
+        with self._lock:
+            self._motor(name).control_mode = int(mode)
 
     def set_registers_silent(self, name: str, silent: bool = True) -> None:
         """Make a motor ignore register reads and writes (firmware without register access, a look-alike) while
