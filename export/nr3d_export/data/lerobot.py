@@ -207,9 +207,10 @@ class _Episode:
 class LeRobotWriter:
     """Writes a LeRobotDataset v3.0 directory; nothing appears at ``root`` until :meth:`finalize` succeeds.
 
-    Each :meth:`save_episode` streams that episode to disk (its rows and PNG frames to the data parquet, one
-    row group per ``IMAGE_ROW_GROUP_ROWS`` frames; its video frames to the encoders; its depth maps to a raw
-    file turned into the ``.npy`` at :meth:`finalize`), so memory holds one episode, not the dataset.
+    Each :meth:`save_episode` streams that episode to disk (its rows and PNG frames appended to the data
+    parquet, in row groups of at most ``IMAGE_ROW_GROUP_ROWS`` frames for PNG datasets; its video frames to the
+    encoders; its depth maps to a raw file turned into the ``.npy`` at :meth:`finalize`), so memory holds one
+    episode, not the dataset.
 
     ``cameras``: names (``front`` -> feature ``observation.images.front``); ``image_size``: (H, W) for all cameras
     or a dict per camera. ``intrinsics``: 3x3 pixel matrices at that size per camera, or None when unknown.
@@ -827,7 +828,7 @@ class LeRobotDataset:
         for f in files:
             try:
                 m = np.load(f, mmap_mode="r")
-            except ValueError as e:
+            except (ValueError, OSError) as e:
                 raise DatasetError(f"depth file {str(f)!r} is not a readable .npy array: {e}") from e
             if m.ndim != 3 or (maps and m.shape[1:] != maps[0].shape[1:]):
                 raise DatasetError(f"depth file {str(f)!r} holds shape {m.shape}; expected (frames, H, W)")
