@@ -348,7 +348,7 @@ def _error_from_header(h: dict[str, Any]) -> ErrorMessage:
     return ErrorMessage(
         code=str(h.get("code", "unknown")),
         message=str(h.get("message", "")),
-        seq=seq if isinstance(seq, int) and _usable_seq(seq) else None,
+        seq=seq if _usable_seq(seq) else None,
         robot_id=str(h.get("robot_id", "")),
     )
 
