@@ -689,7 +689,7 @@ def plot(
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (eval split)")
     ns = sorted(drawn)
-    more = f" ({', '.join(map(str, ns[1:]))} where training seeds are pooled)" if len(ns) > 1 else ""
+    more = f" ({', '.join(map(str, ns[1:]))} episodes where seeds are pooled)" if len(ns) > 1 else ""
     ax.set_title(f"Closed-loop success, {ns[0]} unseen positions per bar{more} (95% Wilson CI)", fontsize=8)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
@@ -900,20 +900,28 @@ def report(
     results2 = load_results(longer) if longer is not None else {}
     # the longer runs' bars pool every training seed trained as long (``<longer>_seed*`` trees)
     longer_seeded = (
-        [load_results(p) for p in sorted(longer.parent.glob(f"{longer.name}_seed*"))] if longer else []
+        [
+            load_results(p)
+            for p in sorted(longer.parent.glob(f"{longer.name}_seed*"))
+            if tree_steps(p) == tree_steps(longer)  # only trees trained as long
+        ]
+        if longer
+        else []
     )
     extra: list[tuple[str, str]] = []
     merged = dict(results)
-    for (t, k), r in sorted(results2.items(), key=lambda x: x[0][1] != "fused"):  # fused bars first
+    pooled_any = False
+    for (t, k), r in results2.items():
         if k in ("fused", "2d"):
-            assert longer is not None
-            steps = trained_steps(longer, t, k)
-            runs = [r, *(res[(t, k)] for res in longer_seeded if (t, k) in res)]
+            # a seed counts for a task only with both variants, as in the table's pooled rows
+            runs = [r, *(res[(t, k)] for res in longer_seeded if (t, "fused") in res and (t, "2d") in res)]
             merged[(t, f"longer:{k}")] = pooled(runs) if len(runs) > 1 else r
-            seeds = f", {len(runs)} training seeds pooled" if len(runs) > 1 else ""
-            label = f"{'NoReal3D (add)' if k == 'fused' else '2D only'}, {steps} steps{seeds}"
-            if (f"longer:{k}", label) not in extra:
-                extra.append((f"longer:{k}", label))
+            pooled_any |= len(runs) > 1
+    if longer is not None:  # one series (and label) per variant, whatever each task's seed count
+        for k, name in (("fused", "NoReal3D (add)"), ("2d", "2D only")):  # fused bars first
+            if any((t, f"longer:{k}") in merged for t in TASKS):
+                seeds = ", training seeds pooled" if pooled_any else ""
+                extra.append((f"longer:{k}", f"{name}, {tree_steps(longer) or '?'} steps{seeds}"))
     order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "phases", "ship")
     entries = sorted(
         Log(root).entries,

@@ -207,8 +207,8 @@ class Batcher:
     A request that finds a free run slot runs at once on the caller's thread: no window, and no hand-off to
     another thread (each costs about a millisecond on a loaded 2-core machine). Requests that arrive while
     every slot is busy queue up; the dedicated batching thread then takes all of them (up to ``max_batch``)
-    and, since others are evidently arriving, waits up to ``window_s`` for more before running them together.
-    At most ``concurrent_runs`` runs are in progress at a time: 1 by default (onnxruntime already uses every
+    and, since others are evidently arriving, waits up to ``window_s`` for more before running them together
+    (one such thread per slot). At most ``concurrent_runs`` runs are in progress at a time: 1 by default (onnxruntime already uses every
     intra-op thread for it); more lets single-threaded runs of a small graph use several cores at once.
     """
 
@@ -224,8 +224,13 @@ class Batcher:
         self._queue: deque[_Request] = deque()
         self._running = 0  # runs (inline or on the thread) in progress
         self._closed = False
-        self._thread = threading.Thread(target=self._loop, name="nr3d-batcher", daemon=True)
-        self._thread.start()
+        # one batching thread per slot, so queued work fills every free slot, not one batch at a time
+        self._threads = [
+            threading.Thread(target=self._loop, name=f"nr3d-batcher-{i}", daemon=True)
+            for i in range(self._slots)
+        ]
+        for t in self._threads:
+            t.start()
 
     def submit(self, req: _Request) -> Future:
         with self._cv:
@@ -251,7 +256,8 @@ class Batcher:
         with self._cv:
             self._closed = True
             self._cv.notify_all()
-        self._thread.join(timeout=5.0)
+        for t in self._threads:
+            t.join(timeout=5.0)
         with self._cv:  # nothing may wait forever on a closed runtime
             while self._queue:
                 self._queue.popleft().future.set_exception(Nr3dError("the policy runtime is closed"))
@@ -280,6 +286,8 @@ class Batcher:
             finally:
                 with self._cv:
                     self._running -= 1
+                    if self._queue and self._slots > 1:  # another batching thread may take the freed slot
+                        self._cv.notify_all()
 
     def _run(self, batch: list[_Request]) -> None:
         t0 = time.perf_counter()

@@ -426,7 +426,10 @@ class Bridge:
         capable = [n for n in silent if get_protocol(self._mb.motors[n].protocol).has_registers]
         if not capable:
             return ""
-        modes = self._mb.read_registers(mit.RID_CTRL_MODE, capable, self.config.start_timeout_s / 3)
+        try:  # a diagnosis only: a bus error here must not replace the "no reply" error it adds to
+            modes = self._mb.read_registers(mit.RID_CTRL_MODE, capable, self.config.start_timeout_s / 3)
+        except Nr3dError:
+            return ""
         other = [
             f"{n!r} reports control mode {modes[n]} ({mit.CTRL_MODES.get(modes[n], 'unknown')})"
             for n in capable

@@ -409,6 +409,14 @@ def train(
             f"resuming: the dataset or flags change the checkpoint's policy settings {changed};"
             " resume on the same dataset without --fov / --intrinsics"
         )
+    # depth pretraining happens before a new run's first step only: asked for on a resume (flag, --set or
+    # overrides) it is refused, since skipping it silently would mislead
+    asked = [v for k, v in (overrides or {}).items() if k.rsplit(".", 1)[-1] == "depth_pretrain_steps" and v]
+    if loaded is not None and asked:
+        raise ConfigError(
+            f"--depth-pretrain-steps {asked[0]} cannot be combined with --resume: the depth net is pretrained"
+            " once, before the first training step of a new run"
+        )
     pcfg, tcfg = cfg.policy, cfg.train
     if tcfg.depth_pretrain_steps and loaded is None and not pcfg.uses_3d:
         raise ConfigError(
@@ -733,12 +741,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.config is not None:
                 raise ConfigError(
                     "--config cannot be combined with --resume (the checkpoint holds the config)"
-                )
-            # pretraining happens before step 1 only: skipping it silently would mislead
-            if args.depth_pretrain_steps:
-                raise ConfigError(
-                    f"--depth-pretrain-steps {args.depth_pretrain_steps} cannot be combined with --resume: the depth"
-                    " net is pretrained once, before the first training step of a new run"
                 )
         else:
             name = args.config or "tiny"

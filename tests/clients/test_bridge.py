@@ -387,6 +387,18 @@ def test_a_motor_mapping_other_ranges_than_its_config_is_named_and_nothing_is_en
         a.close()
 
 
+def test_a_motor_swapped_for_one_with_other_ranges_is_caught_at_reset(arm):
+    arm.bridge.start()
+    arm.cycle(3)
+    arm.bridge.estop()
+    arm.bank.swap_motor("wrist_roll", p_max=4 * math.pi)  # another model on the same ids, its own flash
+    with pytest.raises(
+        MotorError, match=r"'wrist_roll' .*RID 21 holds 12\.5664, its config says p_max = 12\.5"
+    ):
+        arm.bridge.reset()
+    assert arm.bridge.mode == "idle" and arm.bank.status("wrist_roll") == mit.STATUS_DISABLED
+
+
 def test_ranges_that_match_the_config_start_including_float32_rounding():
     # a DM4310-48V (v_max 50) on the wrist and an odd p_max that float32 cannot hold exactly, set alike in
     # the motor and the config: the bridge starts and the positions read back at the right scale

@@ -532,6 +532,41 @@ def test_recording_holds_one_episode_in_memory_not_the_dataset(tmp_path):
     assert ds.num_frames == n_eps * n and not list(root.rglob(".depth-*"))
 
 
+def test_a_failed_depth_write_loses_only_that_episode(tmp_path):
+    """An OS error while saving an episode's depth (a full disk, here a directory where the file should be)
+    is a DatasetError; nothing of that episode stays behind, and the recording goes on and finishes."""
+    rng = np.random.default_rng(9)
+    w = LeRobotWriter(
+        tmp_path / "ds", 30, "koch", ["front"], (8, 10), NAMES, NAMES, video=False, depth_cameras=["front"]
+    )
+    depth = rng.uniform(0.2, 2.0, (3, 5, 8, 10)).astype(np.float16)
+
+    def episode(e: int) -> None:
+        for t in range(5):
+            img = np.full((8, 10, 3), 10 * e + t, np.uint8)
+            w.add_frame({"front": img}, np.full(6, e), np.zeros(6), f"task{e}", depth={"front": depth[e, t]})
+
+    episode(0)
+    w.save_episode()
+    raw = w._depth_raw["front"]  # where the next episode's maps are appended
+    kept = raw.read_bytes()
+    raw.unlink()
+    raw.mkdir()  # the append now fails with an OSError, as a full disk would
+    episode(1)
+    with pytest.raises(DatasetError, match=r"writing the depth maps failed.*the episode was not saved"):
+        w.save_episode()
+    raw.rmdir()
+    raw.write_bytes(kept)
+    w.discard_episode()
+    episode(2)
+    assert w.save_episode() == 1
+    ds = LeRobotDataset(w.finalize())
+    assert ds.num_frames == 10 and [e.tasks for e in ds.episodes] == [("task0",), ("task2",)]
+    assert ds.info["total_tasks"] == 2  # the failed episode's task was not registered
+    np.testing.assert_array_equal(ds.depth("front"), depth[[0, 2]].reshape(10, 8, 10).astype(np.float32))
+    np.testing.assert_array_equal(ds.state[:, 0], [0] * 5 + [2] * 5)
+
+
 def test_depth_rows_are_read_across_files_at_the_stored_precision(tmp_path):
     """``depth(camera, rows, dtype)`` reads only the rows asked for, from every depth file in order, and a
     broken depth file is a DatasetError naming it (depth pretraining used to hold all of it as float32)."""

@@ -316,10 +316,11 @@ def test_resume_keeps_the_split_and_augmentation_of_the_checkpoint(dataset, tmp_
     assert "3 episodes" in err and "this dataset has 4" in err and str(out) in err
     assert out.read_bytes() == before
     # depth pretraining runs before a new run's first step: asked for on a resume it is refused, not skipped
-    assert main([*argv, "--depth-pretrain-steps", "50"]) == 2
-    err = capsys.readouterr().err
-    assert "--depth-pretrain-steps 50 cannot be combined with --resume" in err
-    assert out.read_bytes() == before
+    for ask in (["--depth-pretrain-steps", "50"], ["--set", "depth_pretrain_steps=50"]):
+        assert main([*argv, *ask]) == 2
+        err = capsys.readouterr().err
+        assert "--depth-pretrain-steps 50 cannot be combined with --resume" in err
+        assert out.read_bytes() == before
 
 
 def test_resume_from_a_checkpoint_with_malformed_training_state_exits_2(dataset, tmp_path, capsys):

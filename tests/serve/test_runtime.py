@@ -186,9 +186,8 @@ def test_concurrent_runs_lets_that_many_runs_overlap_and_batches_the_rest(slots:
         for t in threads:
             t.start()
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and inside[0] < slots:
-            time.sleep(0.005)
-        time.sleep(0.05)  # the others have queued behind the busy slots
+        while time.monotonic() < deadline and (inside[0] < slots or len(b._queue) < 3):
+            time.sleep(0.005)  # until N runs hold their slots and the other 3 requests have queued
         assert inside[0] == slots  # exactly N runs in progress, no more
         gate.set()
         for t in threads:
@@ -198,6 +197,58 @@ def test_concurrent_runs_lets_that_many_runs_overlap_and_batches_the_rest(slots:
         assert sum(sizes) == slots + 3 and max(sizes) > 1  # the 3 that waited were batched
     finally:
         gate.set()
+        b.close()
+
+
+def test_queued_requests_fill_every_free_slot() -> None:
+    """With 2 slots and batches of 1, the requests that queued behind two busy runs go on two at a time once
+    those finish, not one batch at a time."""
+    import threading
+
+    from nr3d_serve.runtime import Batcher, _Request
+
+    first, later, lock = threading.Event(), threading.Event(), threading.Lock()
+    calls, inside, later_inside, peak_later = [0], [0], [0], [0]
+
+    def run_batch(batch: list) -> np.ndarray:
+        with lock:
+            calls[0] += 1
+            mine = calls[0]
+            inside[0] += 1
+            if mine > 2:  # the runs of requests that had queued
+                later_inside[0] += 1
+                peak_later[0] = max(peak_later[0], later_inside[0])
+        (first if mine <= 2 else later).wait(5.0)
+        with lock:
+            inside[0] -= 1
+            later_inside[0] -= mine > 2
+        return np.zeros((len(batch), 1, 1), np.float32)
+
+    b = Batcher(run_batch, max_batch=1, window_s=0.0, concurrent_runs=2)
+    try:
+        done: list = []
+        threads = [
+            threading.Thread(
+                target=lambda: done.append(b.submit(_Request(None, None, None, Future(), 0.0)).result(5.0))
+            )
+            for _ in range(6)
+        ]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and (inside[0] < 2 or len(b._queue) < 4):
+            time.sleep(0.005)
+        first.set()  # the two inline runs end; four requests wait in the queue
+        while time.monotonic() < deadline and peak_later[0] < 2:
+            time.sleep(0.005)
+        assert peak_later[0] == 2  # two queued batches in progress at once
+        later.set()
+        for t in threads:
+            t.join(5.0)
+        assert len(done) == 6 and calls[0] == 6
+    finally:
+        first.set()
+        later.set()
         b.close()
 
 

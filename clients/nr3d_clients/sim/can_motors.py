@@ -23,10 +23,12 @@ Only python-can and numpy: no MuJoCo import, so the bank also runs against a rea
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 import numpy as np
@@ -296,6 +298,13 @@ class SimMotorBank:
         """Make a motor ignore the bus entirely (unplugged, wrong id, or a look-alike protocol)."""
         with self._lock:
             self._motor(name).silent = silent
+
+    def swap_motor(self, name: str, **changes: Any) -> None:
+        """Replace a motor by another on the same ids (``p_max=...``, ``t_max=...``): what its frames use and its
+        RID 21-23 report change, as when a motor is exchanged while the bridge runs."""
+        with self._lock:
+            m = self._motor(name)
+            m.cfg = dataclasses.replace(m.cfg, **changes)
 
     def set_control_mode(self, name: str, mode: int) -> None:
         """Put a motor in another control mode (RID 10): it then ignores MIT frames on its id, as a Damiao motor

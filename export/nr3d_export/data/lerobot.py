@@ -19,6 +19,7 @@ This module must not import torch: the robot side writes datasets without it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -308,6 +309,7 @@ class LeRobotWriter:
         }
         self._frames = 0
         self._closed = False
+        self._broken = ""  # why the writer cannot go on (a write that failed half-way), or ""
 
     # -- recording ----------------------------------------------------------------------------------------
     def add_frame(
@@ -365,7 +367,12 @@ class LeRobotWriter:
         return len(self._episodes)
 
     def save_episode(self) -> int:
-        """Write the buffered frames as one episode; returns its episode index."""
+        """Write the buffered frames as one episode; returns its episode index.
+
+        Everything that can fail without touching the disk (PNG encoding) comes first. Then the depth maps are
+        appended (undone if that fails: the episode is simply not saved, and may be saved again or discarded),
+        then the data rows and video frames, which cannot be taken back: a failure there leaves the writer
+        unusable (DatasetError on every later call; ``abort()`` discards the partial dataset)."""
         self._check_open()
         ep = self._episode
         n = len(ep.action)
@@ -373,7 +380,8 @@ class LeRobotWriter:
             raise DatasetError("save_episode: the current episode has no frames")
         e_idx = len(self._episodes)
         from_index = self._frames
-        task_idx = np.array([self._tasks.setdefault(t, len(self._tasks)) for t in ep.tasks], dtype=np.int64)
+        tasks = dict(self._tasks)  # registered only once the episode is saved
+        task_idx = np.array([tasks.setdefault(t, len(tasks)) for t in ep.tasks], dtype=np.int64)
         row: dict[str, Any] = {
             "episode_index": e_idx,
             "length": n,
@@ -398,12 +406,7 @@ class LeRobotWriter:
         cols["task_index"] = pa.array(task_idx)
         for c in self.cameras:
             key = IMAGE_PREFIX + c
-            frames = ep.images[c]
-            self._stats[key].update(np.stack(frames).reshape(-1, 3) / 255.0)
             if self.video:
-                writer = self._video_writer(c)
-                for img in frames:
-                    writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))  # OpenCV expects BGR
                 row.update(
                     {
                         f"videos/{key}/chunk_index": 0,
@@ -414,23 +417,51 @@ class LeRobotWriter:
                 )
             else:
                 pngs = []
-                for img in frames:
+                for img in ep.images[c]:
                     ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                     if not ok:
                         raise DatasetError(f"save_episode: PNG encoding failed for camera {c!r}")
                     pngs.append({"bytes": buf.tobytes(), "path": None})
                 cols[key] = pa.array(pngs, _IMAGE_TYPE)
-        self._write_rows(pa.table(cols))
-        for c in self.depth_cameras:
-            with open(self._depth_raw[c], "ab") as f:
-                f.write(np.ascontiguousarray(np.stack(ep.depth[c]), dtype=np.float16).tobytes())
+        table = pa.table(cols)
+        self._append_depth(ep)
+        try:
+            self._write_rows(table)
+            if self.video:
+                for c in self.cameras:
+                    writer = self._video_writer(c)
+                    for img in ep.images[c]:
+                        writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))  # OpenCV expects BGR
+        except Exception as e:
+            self._broken = f"save_episode of episode {e_idx} failed after writing part of it ({e})"
+            raise DatasetError(
+                f"{self._broken}; the dataset cannot be finished: abort() and record again"
+            ) from e
+        for c in self.cameras:
+            self._stats[IMAGE_PREFIX + c].update(np.stack(ep.images[c]).reshape(-1, 3) / 255.0)
         if self.state_names:
             self._stats[STATE_KEY].update(state)
         self._stats[ACTION_KEY].update(action)
+        self._tasks = tasks
         self._episodes.append(row)
         self._frames += n
         self._episode = _Episode()
         return e_idx
+
+    def _append_depth(self, ep: _Episode) -> None:
+        """Append the episode's depth maps to each camera's raw file; on failure cut every file back."""
+        sizes = {c: p.stat().st_size if p.exists() else 0 for c, p in self._depth_raw.items()}
+        try:
+            for c in self.depth_cameras:
+                with open(self._depth_raw[c], "ab") as f:
+                    f.write(np.ascontiguousarray(np.stack(ep.depth[c]), dtype=np.float16).tobytes())
+        except OSError as e:
+            for c, size in sizes.items():
+                with contextlib.suppress(OSError):
+                    os.truncate(self._depth_raw[c], size)
+            raise DatasetError(
+                f"save_episode: writing the depth maps failed ({e}); the episode was not saved"
+            ) from e
 
     # -- finishing --------------------------------------------------------------------------------------
     def finalize(self) -> Path:
@@ -443,15 +474,19 @@ class LeRobotWriter:
             )
         if not self._episodes:
             raise DatasetError("finalize: no episodes were saved")
-        for w in self._writers.values():
-            w.release()
-        self._writers.clear()
-        assert self._data is not None  # opened by the first save_episode
-        self._data.close()
-        self._data = None
-        self._write_meta()
-        for c in self.depth_cameras:
-            self._write_depth(c)
+        try:
+            for w in self._writers.values():
+                w.release()
+            self._writers.clear()
+            assert self._data is not None  # opened by the first save_episode
+            self._data.close()
+            self._data = None
+            self._write_meta()
+            for c in self.depth_cameras:
+                self._write_depth(c)
+        except Exception as e:
+            self._broken = f"finalize failed ({e})"
+            raise DatasetError(f"{self._broken}; nothing was moved to {str(self.root)!r}: abort() it") from e
         if self.root.exists():  # only with overwrite=True (checked in __init__)
             old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
             os.replace(self.root, old)
@@ -487,6 +522,10 @@ class LeRobotWriter:
     def _check_open(self) -> None:
         if self._closed:
             raise DatasetError(f"LeRobotWriter for {str(self.root)!r} is already finalized or aborted")
+        if self._broken:
+            raise DatasetError(
+                f"LeRobotWriter for {str(self.root)!r}: an earlier {self._broken}; abort() and record again"
+            )
 
     def _video_writer(self, cam: str) -> cv2.VideoWriter:
         if cam not in self._writers:
@@ -511,18 +550,23 @@ class LeRobotWriter:
         self._data.write_table(table, row_group_size=None if self.video else IMAGE_ROW_GROUP_ROWS)
 
     def _write_depth(self, cam: str) -> None:
-        """The raw float16 maps saved episode by episode -> one (N, H, W) ``.npy``, copied in slices."""
+        """The raw float16 maps saved episode by episode -> one (N, H, W) ``.npy``: the header, then the raw
+        bytes copied in 16 MiB blocks (ordinary writes, so a full disk is an OSError, not a crash)."""
         h, w = self.sizes[cam]
+        raw = self._depth_raw[cam]
+        want = self._frames * h * w * 2
+        if raw.stat().st_size != want:
+            raise DatasetError(
+                f"depth of camera {cam!r}: {raw.stat().st_size} bytes written for {self._frames} maps of {h}x{w}"
+                f" (expected {want})"
+            )
         path = self._tmp / DEPTH_PATH.format(video_key=IMAGE_PREFIX + cam, chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
-        raw = np.memmap(self._depth_raw[cam], dtype=np.float16, mode="r", shape=(self._frames, h, w))
-        out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float16, shape=(self._frames, h, w))
-        step = max(1, (64 << 20) // (2 * h * w))  # 64 MiB at a time
-        for i in range(0, self._frames, step):
-            out[i : i + step] = raw[i : i + step]
-        out.flush()
-        del out, raw
-        self._depth_raw[cam].unlink()
+        header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float16)), "fortran_order": False}
+        with open(path, "wb") as out, open(raw, "rb") as src:
+            np.lib.format.write_array_header_1_0(out, {**header, "shape": (self._frames, h, w)})
+            shutil.copyfileobj(src, out, 16 << 20)
+        raw.unlink()
 
     def _features(self) -> dict[str, Any]:
         feats: dict[str, Any] = {}
