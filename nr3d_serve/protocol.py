@@ -335,12 +335,12 @@ def encode_error(err: ErrorMessage) -> bytes:
 
 
 def _usable_seq(seq: Any) -> bool:
-    """An integer (not a bool) that fits int64."""
-    return (
-        isinstance(seq, (int, np.integer))
-        and not isinstance(seq, (bool, np.bool_))
-        and INT64_MIN <= int(seq) <= INT64_MAX
-    )
+    """Whether ``seq`` passes the int64 rule of every other seq (``_i64``)."""
+    try:
+        _i64(seq, "seq")
+    except ProtocolError:
+        return False
+    return True
 
 
 def _error_from_header(h: dict[str, Any]) -> ErrorMessage:

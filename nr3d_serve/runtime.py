@@ -208,8 +208,9 @@ class Batcher:
     another thread (each costs about a millisecond on a loaded 2-core machine). Requests that arrive while
     every slot is busy queue up; the dedicated batching thread then takes all of them (up to ``max_batch``)
     and, since others are evidently arriving, waits up to ``window_s`` for more before running them together
-    (one such thread per slot). At most ``concurrent_runs`` runs are in progress at a time: 1 by default (onnxruntime already uses every
-    intra-op thread for it); more lets single-threaded runs of a small graph use several cores at once.
+    (one such thread per slot). At most ``concurrent_runs`` runs are in progress at a time: 1 by default
+    (onnxruntime already uses every intra-op thread for it); more lets single-threaded runs of a small graph
+    use several cores at once.
     """
 
     def __init__(
@@ -377,7 +378,6 @@ class OnnxPolicy:
         self.max_image_pixels = max_image_pixels
         self._seed = seed
         self._rng = np.random.default_rng(seed)
-        self._rng_lock = threading.Lock()  # concurrent runs draw their noise one at a time
         self._default_k = self._default_intrinsics()
         self._batcher = Batcher(
             self._run_batch, max_batch, batch_window_ms / 1e3, on_batch, concurrent_runs=concurrent_runs
@@ -549,8 +549,9 @@ class OnnxPolicy:
             feeds["state"] = np.stack([r.state for r in batch])  # (B, S)
         if self.has_noise:
             shape = (len(batch), self.spec.chunk_size, self.spec.action_dim)
-            with self._rng_lock:
-                feeds["noise"] = self._rng.standard_normal(shape, dtype=np.float32)  # x_T ~ N(0, I)
+            # x_T ~ N(0, I); numpy's Generator draws under its bit generator's lock, so concurrent runs
+            # get distinct draws of the seeded sequence
+            feeds["noise"] = self._rng.standard_normal(shape, dtype=np.float32)
         (out,) = self._sess.run(["actions"], feeds)
         out = np.asarray(out, dtype=np.float32)  # (B, T, A)
         if out.shape != (len(batch), self.spec.chunk_size, self.spec.action_dim):
