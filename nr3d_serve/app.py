@@ -17,7 +17,8 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 
 from nr3d_serve import __version__
-from nr3d_serve.http import ACT_PATH, ApiError, error_response, ops, v1
+from nr3d_serve.http import ACT_PATH, ApiError, act_router, error_response, ops, v1
+from nr3d_serve.malloc import tune_malloc
 from nr3d_serve.metrics import Metrics
 from nr3d_serve.runtime import OnnxPolicy
 from nr3d_serve.settings import Settings, load_settings
@@ -64,6 +65,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings if settings is not None else load_settings()
+        if s.malloc_tuning:
+            tune_malloc()
         service = Service(settings=s)
         m = service.metrics
         service.policy = OnnxPolicy(
@@ -105,6 +108,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.include_router(ops)
     app.include_router(v1)
+    app.include_router(act_router)
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:

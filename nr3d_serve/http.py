@@ -21,6 +21,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from pydantic import BaseModel, Field
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -130,23 +131,37 @@ ServiceDep = Annotated[Any, Depends(get_service)]
 _bearer = HTTPBearer(auto_error=False, description="required when NR3D_API_TOKEN is set")
 
 
-async def require_token(
-    service: ServiceDep,
-    cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> None:
+def check_token(service: Service, authorization: str | None) -> None:
+    """401 unless ``NR3D_API_TOKEN`` is unset or ``authorization`` is ``Bearer <token>`` (scheme in any case)."""
     token = service.settings.token()
     if token is None:
         return
-    given = cred.credentials if cred is not None else ""
+    scheme, given = get_authorization_scheme_param(authorization)  # what HTTPBearer reads
+    if scheme.lower() != "bearer":
+        given = ""
     # constant-time comparison: no timing side channel on the token
     if not hmac.compare_digest(given.encode(), token.encode()):
         raise ApiError(401, "unauthorized", "missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
 
 
-async def ready_service(service: ServiceDep) -> Service:
+async def require_token(
+    request: Request,
+    service: ServiceDep,
+    _cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    # _bearer declares the scheme in the OpenAPI document; the rule itself is check_token's
+    check_token(service, request.headers.get("authorization"))
+
+
+def ready(service: Service) -> Service:
+    """503 until the policy is loaded."""
     if service.policy is None:
         raise ApiError(503, "unavailable", "the policy is not loaded")
     return service
+
+
+async def ready_service(service: ServiceDep) -> Service:
+    return ready(service)
 
 
 ReadyDep = Annotated[Any, Depends(ready_service)]
@@ -156,6 +171,10 @@ ReadyDep = Annotated[Any, Depends(ready_service)]
 ACT_PATH = "/v1/act"
 ops = APIRouter(tags=["operations"])
 v1 = APIRouter(prefix="/v1", tags=["policy"], dependencies=[Depends(require_token)], responses=ERRORS)
+# /v1/act checks the token and readiness itself (check_token, ready): resolving FastAPI dependencies cost
+# about 0.3 ms a request there (docs/serving.md). Its OpenAPI entry declares the same security as the rest
+# of /v1.
+act_router = APIRouter(prefix="/v1", tags=["policy"], responses=ERRORS)
 
 
 @ops.get("/healthz", response_model=Health)
@@ -201,6 +220,7 @@ async def policy_info(service: ReadyDep) -> PolicyInfo:
 
 
 ACT_BODY = {
+    "security": [{"HTTPBearer": []}],
     "requestBody": {
         "required": True,
         "content": {
@@ -224,13 +244,16 @@ ACT_BODY = {
                 }
             },
         },
-    }
+    },
 }
 
 
-@v1.post("/act", response_model=ActResponse, openapi_extra=ACT_BODY)
-async def act(request: Request, service: ReadyDep) -> Any:
+@act_router.post("/act", response_model=ActResponse, openapi_extra=ACT_BODY)
+async def act(request: Request) -> Any:
     """Infer one action chunk from one observation."""
+    service = request.app.state.service
+    check_token(service, request.headers.get("authorization"))
+    ready(service)
     ctype_raw = request.headers.get("content-type", "")
     ctype, params = parse_options_header(ctype_raw)
     ctype_s = ctype.decode("latin-1").lower()

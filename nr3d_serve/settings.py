@@ -71,6 +71,12 @@ class Settings(BaseSettings):
         " several cores for several robots (batching starts once every run slot is busy)",
     )
 
+    malloc_tuning: bool = Field(
+        True,
+        description="fix glibc's malloc mmap/trim thresholds (8 MiB / 64 MiB) at start-up so per-request"
+        " buffers are reused instead of page-faulted in again on every request (nr3d_serve/malloc.py)",
+    )
+
     # --- input limits
     max_body_bytes: int = Field(16 << 20, ge=1024, description="largest HTTP body or Zenoh message accepted")
     max_image_pixels: int = Field(

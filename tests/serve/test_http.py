@@ -414,6 +414,21 @@ def test_auth_token_guards_v1_only(models: dict[str, Path], tmp_path: Path) -> N
         ).actions.shape == (4, 6)
         assert load_json(srv.url + "/readyz")["ready"]
         assert '"POST /v1/act HTTP/1.1" 200' in srv.log()
+        # /v1/act checks the header itself (not through FastAPI's dependency): the same rule as /v1/policy
+        for header, ok in (
+            ("Bearer s3cret-token", True),
+            ("bearer s3cret-token", True),  # the scheme in any case
+            ("Basic s3cret-token", False),
+            ("Bearers3cret-token", False),
+            ("Bearer s3cret-tokenX", False),
+            ("Bearer", False),
+            ("", False),
+        ):
+            codes = {
+                httpx.get(srv.url + "/v1/policy", headers={"Authorization": header}).status_code,
+                httpx.post(srv.url + "/v1/act", headers={"Authorization": header}, **f).status_code,
+            }
+            assert codes == ({200} if ok else {401}), (header, codes)
 
 
 def test_startup_errors_name_the_setting(tmp_path: Path) -> None:
