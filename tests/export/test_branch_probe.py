@@ -1,0 +1,96 @@
+"""experiments/branch_probe.py: replacing one branch's features moves the actions only as far as they differ."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def bp():
+    spec = importlib.util.spec_from_file_location("branch_probe", REPO / "experiments" / "branch_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def tiny_checkpoint(path: Path, fusion: str = "add") -> Path:
+    from nr3d_export import build_policy, get_config, save_checkpoint
+
+    cfg = get_config("tiny")
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, fusion=fusion))
+    torch.manual_seed(0)
+    save_checkpoint(path, build_policy(cfg.policy).eval(), cfg)
+    return path
+
+
+def synthetic(frames: list[int]) -> dict[str, np.ndarray]:
+    """One random scene per distinct id in ``frames`` (repeated ids: identical frames)."""
+    imgs = {
+        i: np.random.default_rng(i).integers(0, 256, (2, 96, 128, 3), dtype=np.uint8) for i in set(frames)
+    }
+    k = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]], np.float32)
+    return {
+        "images": np.stack([imgs[i] for i in frames]),
+        "intrinsics": np.broadcast_to(k, (len(frames), 2, 3, 3)).copy(),
+        "state": np.stack([np.full(6, 0.1 * i, np.float32) for i in frames]),
+    }
+
+
+def test_identical_frames_leave_mean_and_other_unchanged_but_not_zero(bp, tmp_path) -> None:
+    from nr3d_export.checkpoint import load_checkpoint
+
+    policy = load_checkpoint(tiny_checkpoint(tmp_path / "c.pt")).policy
+    same = bp.probe(policy, synthetic([3, 3, 3]))
+    for branch in ("F_2d", "F_3d"):
+        # another identical frame's features, or their mean: the same numbers up to float rounding
+        assert same["action_change"][branch]["other"] < 1e-6 and same["action_change"][branch]["mean"] < 1e-6
+        assert same["action_change"][branch]["zero"] > 1e-4  # the hook really reaches the fusion
+        assert same["features"][branch]["spread_across_frames"] < 1e-6
+    differ = bp.probe(policy, synthetic([1, 2, 3, 4]))
+    assert differ["frames"] == 4 and differ["action_spread_across_frames"] > 0
+    for branch in ("F_2d", "F_3d"):
+        # an untrained head moves little, but well beyond the rounding seen on identical frames
+        assert differ["action_change"][branch]["other"] > 10 * max(
+            same["action_change"][branch]["other"], 1e-7
+        )
+        assert differ["features"][branch]["spread_across_frames"] > 0
+    # the hook is gone afterwards: the policy answers as before
+    x = {k: torch.from_numpy(v) for k, v in synthetic([1, 2]).items()}
+    with torch.no_grad():
+        a = policy(x["images"], x["intrinsics"], x["state"])
+        assert torch.equal(a, policy(x["images"], x["intrinsics"], x["state"]))
+    assert not policy.fusion._forward_pre_hooks
+
+
+def test_cli_renders_eval_layouts_and_refuses_a_2d_only_policy(tmp_path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, str(REPO / "experiments" / "branch_probe.py"), *args],
+            capture_output=True,
+            text=True,
+            timeout=240,
+            cwd=REPO,
+        )
+
+    r = run(str(tiny_checkpoint(tmp_path / "c.pt")), "--task", "touch_cube", "--frames", "3")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)  # one JSON object, nothing else on stdout
+    assert out["task"] == "touch_cube" and out["fusion"] == "add" and out["frames"] == 3
+    assert out["action_change"]["F_3d"]["zero"] > 0 and out["action_spread_across_frames"] > 0
+    r = run(str(tiny_checkpoint(tmp_path / "2d.pt", fusion="none")), "--task", "touch_cube", "--frames", "2")
+    assert r.returncode != 0 and "no pseudo-3D branch" in r.stderr
+    r = run(str(tmp_path / "missing.pt"), "--task", "touch_cube")
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    r = run(str(tmp_path / "c.pt"), "--task", "touch_cube", "--frames", "1")
+    assert r.returncode == 2 and "--frames must be at least 2" in r.stderr
