@@ -23,7 +23,11 @@ def align_scale_shift(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-image least-squares (s, t), each (B,), so that s·pred + t ≈ target on ``mask``; inputs (B, H, W).
 
-    Solved about the masked means (s = cov(pred, target) / var(pred), t = mean target - s·mean pred): the raw
+    The scale returned is |s|. The policy min-max normalises the net's disparity and turns it into pseudo
+    depth as 1 - d_nor (pseudo_points.py), so a net whose output runs the other way (far bright, near dark)
+    builds the point cloud inside out. A negative s would align such a reversed copy perfectly and score it
+    0. With |s| the reversed copy keeps its orientation and scores as the mirror image it is, with a gradient
+    towards the right sign. Where the least-squares s is positive, nothing changes. Solved about the masked means (s = cov(pred, target) / var(pred), t = mean target - s·mean pred): the raw
     2x2 normal equations cancel catastrophically in float32 when the prediction's offset is large beside its
     spread, and the loss would then stop being zero for an affine copy of the target.
     """
@@ -38,6 +42,7 @@ def align_scale_shift(
     # a prediction constant to within rounding cannot be scaled: the best fit is the mean target
     ok = var > (1e-6 * p_mean) ** 2 + 1e-30
     s = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.zeros_like(var))
+    s = s.abs()  # a reversed prediction is not flipped into place (see above)
     t = g_mean - s * p_mean
     return s, t
 
@@ -47,7 +52,8 @@ def ssi_loss(
 ) -> torch.Tensor:
     """Scale-and-shift-invariant loss between predicted and true disparity, (B, H, W) or (B, 1, H, W).
 
-    Zero when ``pred`` is any affine copy s·target + t (s != 0) of the target.
+    Zero when ``pred`` is any increasing affine copy s·target + t (s > 0) of the target. A reversed copy
+    (s < 0) scores worse than a constant prediction would (``align_scale_shift``).
     """
     if kind not in ("mse", "l1"):
         raise ConfigError(f"ssi_loss kind = {kind!r} is invalid: expected 'mse' or 'l1'")

@@ -398,6 +398,24 @@ def test_ssi_loss_is_zero_for_an_affine_copy() -> None:
     assert torch.isfinite(ssi_loss(torch.ones_like(target), target))
 
 
+def test_ssi_loss_does_not_reward_a_depth_net_that_learnt_the_sign_backwards() -> None:
+    # the policy reads 1 - min-max(disparity) as depth: a reversed disparity is a point cloud inside out
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(3, 16, 16, generator=g) + 0.1
+    constant = float(ssi_loss(torch.ones_like(target), target))
+    assert float(ssi_loss(-3.0 * target + 5.0, target)) > constant  # worse than knowing nothing
+    for kind in ("mse", "l1"):
+        # and the gradient leads a reversed prediction to the right sign: descend on the prediction itself
+        pred = (-target + 0.05 * torch.randn(target.shape, generator=g)).requires_grad_()
+        opt = torch.optim.Adam([pred], lr=0.05)
+        for _ in range(400):
+            opt.zero_grad()
+            ssi_loss(pred, target, kind=kind).backward()
+            opt.step()
+        corr = torch.corrcoef(torch.stack([pred.detach().flatten(), target.flatten()]))[0, 1]
+        assert corr > 0.9, (kind, float(corr))
+
+
 def test_depth_scale_runs_the_unet_on_a_pooled_image_and_keeps_the_size(tmp_path) -> None:
     """depth_scale=2: same parameters, full-size disparity out, the U-Net itself sees a quarter of the pixels,
     and the whole policy exports with parity."""
