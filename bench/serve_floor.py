@@ -24,9 +24,12 @@ the core never idles, and the service's minor page faults per request on each tr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
+import select
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -62,6 +65,7 @@ def _minimal_worker(model: str, decode_jpeg: bool) -> Any:
     cam = spec.cameras[0]
     blank = np.zeros((len(spec.cameras), cam.height, cam.width, 3), np.uint8)
     flag = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
+    rng = np.random.default_rng(0)
 
     def work(payload: bytes) -> bytes:
         t0 = time.perf_counter()
@@ -76,6 +80,8 @@ def _minimal_worker(model: str, decode_jpeg: bool) -> Any:
         }
         if "state" in names:
             feeds["state"] = f.state[None]
+        if "noise" in names:  # a diffusion head's x_T, drawn as the service draws it
+            feeds["noise"] = rng.standard_normal((1, spec.chunk_size, spec.action_dim), dtype=np.float32)
         t1 = time.perf_counter()
         (out,) = sess.run(["actions"], feeds)
         t2 = time.perf_counter()
@@ -218,8 +224,11 @@ def main(argv: list[str] | None = None) -> int:
             ]
             p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE)
             children.append(p)
-            if p.stdout is None or p.stdout.readline().strip() != b"ready":
-                raise RuntimeError(f"the minimal {kind} server did not start")
+            assert p.stdout is not None
+            # "ready" within 60 s, or the child is stuck or gone (its traceback is on this stderr)
+            up, _, _ = select.select([p.stdout], [], [], 60.0)
+            if not up or p.stdout.readline().strip() != b"ready":
+                raise RuntimeError(f"the minimal {kind} server did not start within 60 s")
         srv.wait_ready()
         _wait_http(f"http://127.0.0.1:{ports['http']}", time.monotonic() + 30)
 
@@ -237,9 +246,8 @@ def main(argv: list[str] | None = None) -> int:
         }
         time.sleep(0.5)
         rows: dict[str, list[tuple[float, float, float]]] = {k: [] for k in clients}
-        faults = dict.fromkeys(
-            clients, 0
-        )  # the service process's minor page faults during each variant's blocks
+        # the service process's minor page faults during each variant's blocks
+        faults = dict.fromkeys(clients, 0)
         seq = 0
         for block in range(args.blocks + 1):  # block 0 warms every path up and is not counted
             for name, pol in clients.items():
@@ -255,15 +263,18 @@ def main(argv: list[str] | None = None) -> int:
                         rows[name].append((e2e, ch.timing_ms["inference"], ch.timing_ms["decode"]))
                 if block and srv.proc is not None:
                     faults[name] += _minor_faults(srv.proc.pid) - f0
-    finally:
-        for pol in clients.values():
-            pol.close()
-        for s in sessions:
-            s.close()
+    finally:  # the servers first, so nothing that fails below leaves a process behind
         for p in children:
             p.kill()
             p.wait(10)
         srv.stop()
+        for pol in clients.values():
+            with contextlib.suppress(Exception):
+                pol.close()
+        for s in sessions:
+            with contextlib.suppress(Exception):
+                s.close()
+        shutil.rmtree(tmp, ignore_errors=True)
 
     def r3(x: float) -> float:
         return round(float(x), 3)
@@ -288,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
             cv2.imdecode(np.frombuffer(im.data, np.uint8), flag)
         tight.append((time.perf_counter() - t) * 1e3)
     out = {
-        "model": str(model),
+        "model": str(args.model)
+        if args.model
+        else "the 224x224 two-camera contract model (built, then removed)",
         "cameras": [f"{c.name} {c.height}x{c.width}" for c in spec.cameras],
         "jpeg_bytes": jpeg_bytes,
         "requests_per_variant": args.n * args.blocks,

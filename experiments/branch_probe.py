@@ -9,7 +9,7 @@ runs the checkpoint's policy on them. A forward pre-hook on the fusion module th
 features, keeping the other as it is, by:
 
 - ``mean``: their mean over the frames (what the branch says about every layout alike);
-- ``other``: another frame's (the next layout's, cyclically);
+- ``other``: another frame's (the previous layout's, cyclically);
 - ``zero``: zeros.
 
 Per replacement it reports the mean absolute change of the action chunk in robot units. Beside it is the
@@ -86,9 +86,10 @@ def probe(policy: Any, obs: dict[str, np.ndarray]) -> dict[str, Any]:
 
     handle = policy.fusion.register_forward_pre_hook(hook)
     noise = None
-    if policy.cfg.head == "diffusion":  # the same x_T for every run, so only the features differ
+    if policy.cfg.head == "diffusion":  # one x_T for every frame and run, so only the features differ
         g = torch.Generator().manual_seed(0)
-        noise = torch.randn(n_frames, policy.cfg.chunk_size, policy.cfg.action_dim, generator=g)
+        noise = torch.randn(1, policy.cfg.chunk_size, policy.cfg.action_dim, generator=g)
+        noise = noise.expand(n_frames, -1, -1).contiguous()
     try:
         with torch.no_grad():
             base = policy(x["images"], x["intrinsics"], state, noise).numpy()
@@ -144,6 +145,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"branch_probe: {e}", file=sys.stderr)
         return 2
     cfg = ck.policy.cfg
+    if ck.policy.fusion is None:
+        print(
+            "branch_probe: this policy has fusion 'none': it has no pseudo-3D branch to probe",
+            file=sys.stderr,
+        )
+        return 2
     obs = observations(args.task, list(cfg.cameras), tuple(cfg.image_size), args.frames, args.seed)
     out = {"checkpoint": str(args.checkpoint), "task": args.task, "fusion": cfg.fusion, "step": ck.step}
     out.update(probe(ck.policy, obs))

@@ -114,9 +114,8 @@ def error_response(
 
 
 # --- dependencies ------------------------------------------------------------------------------------------
-# ``async def`` although none of them awaits: FastAPI runs a plain ``def`` dependency on its thread pool, and on
-# /v1/act the three hand-offs that cost (get_service, require_token, ready_service) came before the one to
-# the inference thread.
+# ``async def`` although none of them awaits: FastAPI runs a plain ``def`` dependency on its thread pool, a
+# hand-off to another thread per dependency and request. /v1/act uses none of them (act_router below).
 
 
 async def get_service(request: Request) -> Service:
@@ -173,7 +172,8 @@ ops = APIRouter(tags=["operations"])
 v1 = APIRouter(prefix="/v1", tags=["policy"], dependencies=[Depends(require_token)], responses=ERRORS)
 # /v1/act checks the token and readiness itself (check_token, ready): resolving FastAPI dependencies cost
 # about 0.3 ms a request there (docs/serving.md). Its OpenAPI entry declares the same security as the rest
-# of /v1.
+# of /v1. This router has no auth dependency: a route added to it must call check_token itself
+# (tests/serve/test_http.py checks that every /v1 route refuses a request without the token).
 act_router = APIRouter(prefix="/v1", tags=["policy"], responses=ERRORS)
 
 
@@ -220,7 +220,7 @@ async def policy_info(service: ReadyDep) -> PolicyInfo:
 
 
 ACT_BODY = {
-    "security": [{"HTTPBearer": []}],
+    "security": [{_bearer.scheme_name: []}],
     "requestBody": {
         "required": True,
         "content": {

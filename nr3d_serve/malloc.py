@@ -13,9 +13,8 @@ Other C libraries (musl, macOS) are left alone: ``tune_malloc`` then reports Fal
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
-import sys
+import os
 
 log = logging.getLogger("nr3d.malloc")
 
@@ -28,15 +27,14 @@ TRIM_THRESHOLD_BYTES = 64 << 20  # a free heap top above this goes back to the k
 
 
 def _glibc() -> ctypes.CDLL | None:
-    if not sys.platform.startswith("linux"):
-        return None
+    """This process's own C library when it is glibc (``CS_GNU_LIBC_VERSION`` exists only there), else None."""
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.gnu_get_libc_version.restype = ctypes.c_char_p
-        libc.gnu_get_libc_version()  # only glibc has it
+        if not os.confstr("CS_GNU_LIBC_VERSION"):
+            return None
+        libc = ctypes.CDLL(None)  # the symbols already loaded into this process, not a library found on disk
         libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
         libc.mallopt.restype = ctypes.c_int
-    except (OSError, AttributeError):
+    except (AttributeError, OSError, ValueError):  # no confstr (Windows), unknown name, no mallopt
         return None
     return libc
 
@@ -55,10 +53,15 @@ def tune_malloc(
             raise ValueError(f"{name} must be an integer number of bytes in {lo}..{hi}, got {v!r}")
     libc = _glibc()
     if libc is None:
+        log.info("not glibc: malloc thresholds left as they are")
         return False
     ok = libc.mallopt(M_MMAP_THRESHOLD, int(mmap_threshold)) == 1
     ok = libc.mallopt(M_TRIM_THRESHOLD, int(trim_threshold)) == 1 and ok
-    if not ok:
+    if ok:
+        log.info(
+            "glibc malloc thresholds fixed: mmap %d bytes, trim %d bytes", mmap_threshold, trim_threshold
+        )
+    else:
         log.warning("glibc refused the malloc thresholds (mmap %d, trim %d)", mmap_threshold, trim_threshold)
     return ok
 

@@ -18,6 +18,24 @@ from nr3d_serve.errors import ConfigError, DatasetError
 from .model.policy import IMAGENET_MEAN, IMAGENET_STD
 
 
+def _moments(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-image masked (mean pred, mean target, var pred, var target, cov, pixel count), each (B,)."""
+    m = mask.float().flatten(1)
+    p, g = pred.flatten(1), target.flatten(1)
+    n = m.sum(1)
+    n_safe = n.clamp(min=1.0)
+    p_mean, g_mean = (m * p).sum(1) / n_safe, (m * g).sum(1) / n_safe
+    pc, gc = m * (p - p_mean[:, None]), m * (g - g_mean[:, None])
+    return p_mean, g_mean, (pc * pc).sum(1) / n_safe, (gc * gc).sum(1) / n_safe, (pc * gc).sum(1) / n_safe, n
+
+
+def _scalable(p_mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """False where a prediction is constant to within rounding: it cannot be scaled (the best fit is the mean)."""
+    return var > (1e-6 * p_mean) ** 2 + 1e-30
+
+
 def align_scale_shift(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -26,25 +44,17 @@ def align_scale_shift(
     The scale returned is |s|. The policy min-max normalises the net's disparity and turns it into pseudo
     depth as 1 - d_nor (pseudo_points.py), so a net whose output runs the other way (far bright, near dark)
     builds the point cloud inside out. A negative s would align such a reversed copy perfectly and score it
-    0. With |s| the reversed copy keeps its orientation and scores as the mirror image it is, with a gradient
-    towards the right sign. Where the least-squares s is positive, nothing changes. Solved about the masked means (s = cov(pred, target) / var(pred), t = mean target - s·mean pred): the raw
+    0; with |s| the reversed copy keeps its orientation and is scored as the mirror image it is. Where the
+    least-squares s is positive, nothing changes.
+
+    Solved about the masked means (s = cov(pred, target) / var(pred), t = mean target - s·mean pred): the raw
     2x2 normal equations cancel catastrophically in float32 when the prediction's offset is large beside its
     spread, and the loss would then stop being zero for an affine copy of the target.
     """
-    m = mask.float().flatten(1)
-    p, g = pred.flatten(1), target.flatten(1)
-    n = m.sum(1)
-    n_safe = n.clamp(min=1.0)
-    p_mean, g_mean = (m * p).sum(1) / n_safe, (m * g).sum(1) / n_safe
-    pc, gc = m * (p - p_mean[:, None]), m * (g - g_mean[:, None])
-    var = (pc * pc).sum(1) / n_safe
-    cov = (pc * gc).sum(1) / n_safe
-    # a prediction constant to within rounding cannot be scaled: the best fit is the mean target
-    ok = var > (1e-6 * p_mean) ** 2 + 1e-30
-    s = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.zeros_like(var))
-    s = s.abs()  # a reversed prediction is not flipped into place (see above)
-    t = g_mean - s * p_mean
-    return s, t
+    p_mean, g_mean, var, _var_g, cov, _n = _moments(pred, target, mask)
+    ok = _scalable(p_mean, var)
+    s = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.zeros_like(var)).abs()
+    return s, g_mean - s * p_mean
 
 
 def ssi_loss(
@@ -52,8 +62,12 @@ def ssi_loss(
 ) -> torch.Tensor:
     """Scale-and-shift-invariant loss between predicted and true disparity, (B, H, W) or (B, 1, H, W).
 
-    Zero when ``pred`` is any increasing affine copy s·target + t (s > 0) of the target. A reversed copy
-    (s < 0) scores worse than a constant prediction would (``align_scale_shift``).
+    Zero when ``pred`` is any increasing affine copy s·target + t (s > 0) of the target. An image whose
+    prediction is anti-correlated with its target (correlation rho < 0) also pays 2·|rho| times its target's
+    variance (mse) or standard deviation (l1). Aligned with |s| alone (``align_scale_shift``), a reversed
+    prediction already scores worse than a constant one, but its gradient fades as it decorrelates: at rho =
+    0 the aligned loss is flat. The linear term keeps pushing it through to the right sign. Images with
+    rho >= 0 pay nothing extra.
     """
     if kind not in ("mse", "l1"):
         raise ConfigError(f"ssi_loss kind = {kind!r} is invalid: expected 'mse' or 'l1'")
@@ -70,7 +84,14 @@ def ssi_loss(
     aligned = s.view(-1, 1, 1) * pred + t.view(-1, 1, 1)
     err = (aligned - target).abs() if kind == "l1" else (aligned - target).pow(2)
     m = mask.float()
-    return (err * m).sum() / m.sum().clamp(min=1.0)
+    loss = (err * m).sum() / m.sum().clamp(min=1.0)
+    p_mean, _g_mean, var_p, var_g, cov, n = _moments(pred, target, mask)
+    ok = _scalable(p_mean, var_p) & (var_g > 0)
+    denom = torch.where(ok, (var_p * var_g).sqrt(), torch.ones_like(var_p))
+    rho = torch.where(ok, cov / denom, torch.zeros_like(cov))
+    spread = var_g if kind == "mse" else var_g.sqrt()
+    reversed_penalty = 2.0 * torch.relu(-rho) * spread
+    return loss + (reversed_penalty * n).sum() / n.sum().clamp(min=1.0)
 
 
 def depth_to_disparity(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

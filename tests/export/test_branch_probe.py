@@ -24,11 +24,11 @@ def bp():
     return mod
 
 
-def tiny_checkpoint(path: Path, fusion: str = "add") -> Path:
+def tiny_checkpoint(path: Path, fusion: str = "add", head: str = "act") -> Path:
     from nr3d_export import build_policy, get_config, save_checkpoint
 
     cfg = get_config("tiny")
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, fusion=fusion))
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, fusion=fusion, head=head))
     torch.manual_seed(0)
     save_checkpoint(path, build_policy(cfg.policy).eval(), cfg)
     return path
@@ -47,29 +47,35 @@ def synthetic(frames: list[int]) -> dict[str, np.ndarray]:
     }
 
 
-def test_identical_frames_leave_mean_and_other_unchanged_but_not_zero(bp, tmp_path) -> None:
+@pytest.mark.parametrize("head", ["act", "diffusion"])
+def test_identical_frames_leave_mean_and_other_unchanged_but_not_zero(bp, tmp_path, head) -> None:
     from nr3d_export.checkpoint import load_checkpoint
 
-    policy = load_checkpoint(tiny_checkpoint(tmp_path / "c.pt")).policy
+    policy = load_checkpoint(tiny_checkpoint(tmp_path / "c.pt", head=head)).policy
     same = bp.probe(policy, synthetic([3, 3, 3]))
+    # identical layouts answer identical chunks (diffusion: one x_T for every frame)
+    assert same["action_spread_across_frames"] < 1e-5
     for branch in ("F_2d", "F_3d"):
         # another identical frame's features, or their mean: the same numbers up to float rounding
         assert same["action_change"][branch]["other"] < 1e-6 and same["action_change"][branch]["mean"] < 1e-6
-        assert same["action_change"][branch]["zero"] > 1e-4  # the hook really reaches the fusion
+        # the hook really reaches the fusion: zeroing a branch moves the answer beyond rounding (an untrained
+        # diffusion head, through its keypoints, barely reads the features: there it must move at all)
+        floor = 10 * max(same["action_change"][branch]["other"], 1e-7) if head == "act" else 0.0
+        assert same["action_change"][branch]["zero"] > floor
         assert same["features"][branch]["spread_across_frames"] < 1e-6
     differ = bp.probe(policy, synthetic([1, 2, 3, 4]))
     assert differ["frames"] == 4 and differ["action_spread_across_frames"] > 0
     for branch in ("F_2d", "F_3d"):
-        # an untrained head moves little, but well beyond the rounding seen on identical frames
-        assert differ["action_change"][branch]["other"] > 10 * max(
-            same["action_change"][branch]["other"], 1e-7
-        )
+        # an untrained head moves little, but beyond the rounding seen on identical frames
+        floor = 10 * max(same["action_change"][branch]["other"], 1e-7) if head == "act" else 0.0
+        assert differ["action_change"][branch]["other"] > floor
         assert differ["features"][branch]["spread_across_frames"] > 0
     # the hook is gone afterwards: the policy answers as before
     x = {k: torch.from_numpy(v) for k, v in synthetic([1, 2]).items()}
+    noise = torch.zeros(2, policy.cfg.chunk_size, policy.cfg.action_dim) if head == "diffusion" else None
     with torch.no_grad():
-        a = policy(x["images"], x["intrinsics"], x["state"])
-        assert torch.equal(a, policy(x["images"], x["intrinsics"], x["state"]))
+        a = policy(x["images"], x["intrinsics"], x["state"], noise)
+        assert torch.equal(a, policy(x["images"], x["intrinsics"], x["state"], noise))
     assert not policy.fusion._forward_pre_hooks
 
 
@@ -89,7 +95,7 @@ def test_cli_renders_eval_layouts_and_refuses_a_2d_only_policy(tmp_path) -> None
     assert out["task"] == "touch_cube" and out["fusion"] == "add" and out["frames"] == 3
     assert out["action_change"]["F_3d"]["zero"] > 0 and out["action_spread_across_frames"] > 0
     r = run(str(tiny_checkpoint(tmp_path / "2d.pt", fusion="none")), "--task", "touch_cube", "--frames", "2")
-    assert r.returncode != 0 and "no pseudo-3D branch" in r.stderr
+    assert r.returncode == 2 and "no pseudo-3D branch" in r.stderr
     r = run(str(tmp_path / "missing.pt"), "--task", "touch_cube")
     assert r.returncode == 2 and "does not exist" in r.stderr
     r = run(str(tmp_path / "c.pt"), "--task", "touch_cube", "--frames", "1")

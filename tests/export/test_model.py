@@ -404,10 +404,15 @@ def test_ssi_loss_does_not_reward_a_depth_net_that_learnt_the_sign_backwards() -
     target = torch.rand(3, 16, 16, generator=g) + 0.1
     constant = float(ssi_loss(torch.ones_like(target), target))
     assert float(ssi_loss(-3.0 * target + 5.0, target)) > constant  # worse than knowing nothing
+    # a prediction correlated the right way pays nothing extra: still exactly the aligned error
+    noisy = target + 0.1 * torch.randn(target.shape, generator=g)
+    s, t = align_scale_shift(noisy, target, torch.ones_like(target, dtype=torch.bool))
+    aligned = s.view(-1, 1, 1) * noisy + t.view(-1, 1, 1)
+    assert float(ssi_loss(noisy, target)) == pytest.approx(float((aligned - target).pow(2).mean()), rel=1e-6)
     for kind in ("mse", "l1"):
         # and the gradient leads a reversed prediction to the right sign: descend on the prediction itself
         pred = (-target + 0.05 * torch.randn(target.shape, generator=g)).requires_grad_()
-        opt = torch.optim.Adam([pred], lr=0.05)
+        opt = torch.optim.SGD([pred], lr=20.0)  # plain SGD: no step-size normalisation to hide a flat loss
         for _ in range(400):
             opt.zero_grad()
             ssi_loss(pred, target, kind=kind).backward()

@@ -40,6 +40,12 @@ def test_floor_serves_every_variant_and_prints_its_figures(tmp_path: Path) -> No
     assert out["jpeg_decode_tight_loop_ms_p50"] > 0
 
 
+def test_floor_feeds_a_diffusion_models_noise(models: dict[str, Path]) -> None:
+    r = run_floor("--model", str(models["diffusion"]), "--n", "3", "--blocks", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout)["variants"]["zenoh_minimal"]["inference_ms_p50"] > 0
+
+
 def test_floor_refuses_empty_runs() -> None:
     r = run_floor("--n", "0")
     assert r.returncode == 2 and "--n and --blocks must be at least 1" in r.stderr, r.stderr[-500:]

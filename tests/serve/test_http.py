@@ -429,6 +429,13 @@ def test_auth_token_guards_v1_only(models: dict[str, Path], tmp_path: Path) -> N
                 httpx.post(srv.url + "/v1/act", headers={"Authorization": header}, **f).status_code,
             }
             assert codes == ({200} if ok else {401}), (header, codes)
+        # every /v1 route the OpenAPI document lists refuses a request without the token (/v1/act checks it
+        # itself, outside the router's dependency: a route added beside it must too)
+        paths = load_json(srv.url + "/openapi.json")["paths"]
+        routes = [(m, p) for p, ops in paths.items() if p.startswith("/v1/") for m in ops]
+        assert ("post", "/v1/act") in routes and ("get", "/v1/policy") in routes
+        for method, path in routes:
+            assert httpx.request(method.upper(), srv.url + path).status_code == 401, (method, path)
 
 
 def test_startup_errors_name_the_setting(tmp_path: Path) -> None:

@@ -56,6 +56,7 @@ def test_served_requests_reuse_their_buffers_on_both_transports(tmp_path: Path) 
         return FrameMessage("r0", seq, now_ns(), images, np.zeros(6, np.float32), k)
 
     env = {"NR3D_MODEL": str(model), "NR3D_THREADS": "1", "NR3D_MAX_FRAME_AGE_MS": "0"}
+    env["NR3D_MALLOC_TUNING"] = "true"  # the default, whatever the caller's environment says
     with running_server(env, tmp_path / "server.log") as srv:
         session = open_session(build_zenoh_config("peer", connect=srv.zenoh))
         try:
