@@ -79,6 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             on_batch=m.observe_batch,
             providers=s.providers,
             concurrent_runs=s.concurrent_runs,
+            jpeg_reduced_decode=s.jpeg_reduced_decode,
         )
         m.model_loaded.set(1)
         log.info("policy %s loaded from %s", service.policy.spec.model_id, service.policy.path)

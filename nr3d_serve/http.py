@@ -30,14 +30,15 @@ from nr3d_serve.errors import InputError, ProtocolError
 from nr3d_serve.protocol import (
     INT64_MAX,
     INT64_MIN,
+    EncodedImage,
+    FrameMessage,
     age_ms,
     as_float32,
     decode_frame,
     encode_actions,
     loads_json,
 )
-from nr3d_serve.runtime import decode_image
-from nr3d_serve.spec import RESERVED_CAMERA_NAMES, ActionChunk, Observation
+from nr3d_serve.spec import RESERVED_CAMERA_NAMES, ActionChunk
 
 if TYPE_CHECKING:
     from nr3d_serve.app import Service
@@ -420,13 +421,9 @@ def _act_multipart(service: Service, parts: dict[str, bytes]) -> tuple[ActionChu
             f"image parts do not match the policy's cameras: missing {missing}, unknown {unknown};"
             f" expected one part per camera {list(spec.camera_names)} plus 'state' (and optional 'intrinsics', 'seq')"
         )
-    limit = service.settings.max_image_pixels
-    images = {
-        name: decode_image(data, None, limit, what=f"camera {name!r}")
-        for name, data in parts.items()
-        if name not in RESERVED_PARTS
-    }
-    return policy.infer(Observation(images, state, intr, seq=seq)), ""
+    # decoded like a protocol frame's images (scaled JPEG decode, intrinsics scaled with it), and timed with them
+    images = [EncodedImage(name, "", data) for name, data in parts.items() if name not in RESERVED_PARTS]
+    return policy.infer_frame(FrameMessage("", seq, 0, images, state, intr)), ""
 
 
 def _act_frame(service: Service, body: bytes) -> tuple[ActionChunk, str]:

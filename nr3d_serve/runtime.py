@@ -3,6 +3,7 @@
 The path of one request (one robot, one instant)::
 
     bytes (JPEG/PNG/rgb8) --decode_image--> (H0, W0, 3) uint8 --resize--> (H, W, 3) at the model's input size
+    (a JPEG of at least 2H x 2W decodes at 1/2, 1/4 or 1/8 scale, its K scaled with it: ``jpeg_scale``)
     intrinsics K (at H0 x W0) --scale_intrinsics(W/W0, H/H0)--> K at H x W
     state (S,) --validated--> float32
     -> Batcher: requests already waiting are stacked into (B, N_cam, H, W, 3) ... -> one session.run -> (B, T, A)
@@ -43,6 +44,16 @@ log = logging.getLogger("nr3d.runtime")
 _IMREAD_COLOR = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
 # pixels as captured: an EXIF orientation tag would rotate the image away from the size its header declares
 _IMREAD_FLAG = _IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+# libjpeg can decode at 1/2, 1/4 or 1/8 scale inside its IDCT: a 640x480 camera frame for a 224x224 model
+# decodes in about 60 % of the time of a full decode and shrink (docs/serving.md)
+_JPEG_REDUCED = {
+    k: (flag & ~cv2.IMREAD_COLOR) | _IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    for k, flag in (
+        (2, cv2.IMREAD_REDUCED_COLOR_2),
+        (4, cv2.IMREAD_REDUCED_COLOR_4),
+        (8, cv2.IMREAD_REDUCED_COLOR_8),
+    )
+}
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -93,10 +104,47 @@ def image_header_size(data: bytes, fmt: str) -> tuple[int, int]:
     raise InputError("JPEG image is truncated: no frame header (SOF) found")
 
 
+def jpeg_scale(height: int, width: int, target: tuple[int, int] | None) -> int:
+    """The largest of 8, 4, 2 at which a ``height`` x ``width`` JPEG still decodes to at least ``target``
+    (height, width) pixels (libjpeg rounds the scaled size up), else 1 (a full decode)."""
+    if target is None:
+        return 1
+    th, tw = target
+    for k in (8, 4, 2):
+        if -(-height // k) >= th and -(-width // k) >= tw:
+            return k
+    return 1
+
+
 def decode_image(
-    data: bytes, encoding: str | None, max_pixels: int, height: int = 0, width: int = 0, what: str = "image"
+    data: bytes,
+    encoding: str | None,
+    max_pixels: int,
+    height: int = 0,
+    width: int = 0,
+    what: str = "image",
+    target: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """JPEG/PNG bytes or packed rgb8 rows -> RGB uint8 (H, W, 3). ``encoding=None`` sniffs the format."""
+    """JPEG/PNG bytes or packed rgb8 rows -> RGB uint8 (H, W, 3). ``encoding=None`` sniffs the format.
+
+    ``target`` (height, width): the size the image is for. A JPEG at least twice as large in both directions
+    is then decoded at 1/2, 1/4 or 1/8 scale (``jpeg_scale``), never below ``target``. Use
+    ``decode_image_sized`` to learn the size as sent.
+    """
+    return decode_image_sized(data, encoding, max_pixels, height, width, what, target)[0]
+
+
+def decode_image_sized(
+    data: bytes,
+    encoding: str | None,
+    max_pixels: int,
+    height: int = 0,
+    width: int = 0,
+    what: str = "image",
+    target: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """``decode_image``, and the (height, width) of the image as sent (larger than the array's after a scaled
+    JPEG decode)."""
     if encoding == "rgb8":
         if height <= 0 or width <= 0:
             raise InputError(f"{what}: rgb8 needs a positive height and width, got {height}x{width}")
@@ -106,7 +154,7 @@ def decode_image(
             raise InputError(
                 f"{what}: rgb8 {width}x{height} needs {height * width * 3} bytes, got {len(data)}"
             )
-        return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+        return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3), (height, width)
     fmt = sniff_format(data)
     if fmt is None:
         head = bytes(data[:8])
@@ -125,10 +173,13 @@ def decode_image(
         raise InputError(f"{what}: JPEG image is truncated (no end-of-image marker)")
     if fmt == "png" and b"IEND" not in data[-12:]:
         raise InputError(f"{what}: PNG image is truncated (no IEND chunk)")
-    out = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _IMREAD_FLAG)
-    if out is None or out.shape[:2] != (h, w):
+    k = jpeg_scale(h, w, target) if fmt == "jpeg" else 1
+    flag, want = (_IMREAD_FLAG, (h, w)) if k == 1 else (_JPEG_REDUCED[k], (-(-h // k), -(-w // k)))
+    out = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
+    if out is None or out.shape[:2] != want:
         raise InputError(f"{what}: {fmt} image could not be decoded (corrupt data)")
-    return out if _IMREAD_COLOR != cv2.IMREAD_COLOR else cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    out = out if _IMREAD_COLOR != cv2.IMREAD_COLOR else cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    return out, (h, w)
 
 
 _DECODE_POOL: ThreadPoolExecutor | None = None
@@ -146,7 +197,11 @@ def _decode_pool() -> ThreadPoolExecutor:
 
 
 def frame_to_observation(
-    frame: FrameMessage, max_pixels: int, parallel: bool = True, cameras: Sequence[str] | None = None
+    frame: FrameMessage,
+    max_pixels: int,
+    parallel: bool = True,
+    cameras: Sequence[str] | None = None,
+    target: tuple[int, int] | None = None,
 ) -> Observation:
     """Decode every image of a wire frame; names the camera in every error.
 
@@ -154,6 +209,8 @@ def frame_to_observation(
     any image is decoded (the pixel limit is per image, so a frame of many images must not get that far).
     With several cameras, all but the first decode on a small shared pool while this thread decodes the
     first: OpenCV releases the GIL, so two 224x224 JPEGs take the time of one when a second core is free.
+    ``target``: the model's input (height, width); JPEGs at least twice that size decode at a reduced scale
+    (``decode_image``), and the intrinsics sent for them are scaled to the decoded size.
     """
     names = [im.camera for im in frame.images]
     dup = sorted({n for n in names if names.count(n) > 1})
@@ -162,8 +219,11 @@ def frame_to_observation(
     if cameras is not None:
         check_cameras(names, cameras)
 
-    def one(im: EncodedImage) -> np.ndarray:
-        return decode_image(im.data, im.encoding, max_pixels, im.height, im.width, f"camera {im.camera!r}")
+    def one(im: EncodedImage) -> tuple[np.ndarray, tuple[int, int]]:
+        enc = im.encoding or None  # "" (multipart parts): sniffed
+        return decode_image_sized(
+            im.data, enc, max_pixels, im.height, im.width, f"camera {im.camera!r}", target
+        )
 
     ims = frame.images
     if parallel and len(ims) > 1:
@@ -172,8 +232,15 @@ def frame_to_observation(
         decoded = [first, *(f.result() for f in futures)]
     else:
         decoded = [one(im) for im in ims]
-    images = dict(zip(names, decoded, strict=True))
-    return Observation(images, frame.state, frame.intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)
+    images = {n: im for n, (im, _sent) in zip(names, decoded, strict=True)}
+    intrinsics = frame.intrinsics
+    for n, (im, (h0, w0)) in zip(names, decoded, strict=True):
+        if intrinsics is not None and n in intrinsics and im.shape[:2] != (h0, w0):
+            k = np.asarray(intrinsics[n], dtype=np.float32)
+            if k.size == 9:  # a wrong shape is refused, naming the camera, by OnnxPolicy.prepare
+                intrinsics = dict(intrinsics)
+                intrinsics[n] = scale_intrinsics(k.reshape(3, 3), im.shape[1] / w0, im.shape[0] / h0)
+    return Observation(images, frame.state, intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)
 
 
 def encode_image(rgb: np.ndarray, camera: str, encoding: str = "jpeg", quality: int = 90) -> EncodedImage:
@@ -341,6 +408,7 @@ class OnnxPolicy:
         on_batch: Any = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
         concurrent_runs: int = 1,
+        jpeg_reduced_decode: bool = True,
     ) -> None:
         import onnxruntime as ort  # the service's one heavy import, here rather than at module level
 
@@ -376,6 +444,7 @@ class OnnxPolicy:
         self.has_state = "state" in self._inputs
         self.has_noise = "noise" in self._inputs
         self.max_image_pixels = max_image_pixels
+        self.jpeg_reduced_decode = bool(jpeg_reduced_decode)
         self._seed = seed
         self._rng = np.random.default_rng(seed)
         self._default_k = self._default_intrinsics()
@@ -446,7 +515,11 @@ class OnnxPolicy:
     def infer_frame(self, frame: FrameMessage) -> ActionChunk:
         """Decode a wire frame and infer; ``timing_ms['decode']`` includes decoding and resizing."""
         t0 = time.perf_counter()
-        obs = frame_to_observation(frame, self.max_image_pixels, cameras=self.spec.camera_names)
+        cam = self.spec.cameras[0]  # every camera has the model's one input size (_check_graph)
+        target = (cam.height, cam.width) if self.jpeg_reduced_decode else None
+        obs = frame_to_observation(
+            frame, self.max_image_pixels, cameras=self.spec.camera_names, target=target
+        )
         prep = self.prepare(obs)
         return self.infer_prepared(*prep, seq=frame.seq, stamp_ns=frame.stamp_ns, t0=t0)
 

@@ -82,6 +82,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(
         4096 * 4096, ge=1, description="largest image (width*height) accepted, checked before decoding"
     )
+    jpeg_reduced_decode: bool = Field(
+        True,
+        description="decode JPEGs at least twice the model's input size at 1/2, 1/4 or 1/8 scale (libjpeg's"
+        " scaled IDCT), never below the input size, instead of decoding them whole and then shrinking them",
+    )
     max_frame_age_ms: float = Field(
         500.0, ge=0.0, description="frames older than this are dropped as stale (0 disables the check)"
     )

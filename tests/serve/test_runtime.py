@@ -25,6 +25,7 @@ from nr3d_serve.runtime import (
     encode_image,
     frame_to_observation,
     image_header_size,
+    jpeg_scale,
 )
 from nr3d_serve.settings import DEFAULT_MODEL, Settings, load_settings
 from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
@@ -351,6 +352,60 @@ def test_jpeg_with_an_exif_orientation_is_taken_as_captured() -> None:
     out = decode_image(tagged, "jpeg", 1 << 20, what="front")
     assert out.shape == (48, 80, 3)  # not rotated to 80x48 (nor refused as corrupt)
     np.testing.assert_array_equal(out, decode_image(data, "jpeg", 1 << 20, what="front"))
+
+
+def test_jpeg_scale_never_goes_below_the_model_input() -> None:
+    assert jpeg_scale(480, 640, (224, 224)) == 2
+    assert jpeg_scale(480, 640, (96, 128)) == 4  # 120x160; 1/8 would be 60x80
+    assert jpeg_scale(481, 641, (60, 80)) == 8  # libjpeg rounds up: 61x81
+    assert jpeg_scale(224, 224, (224, 224)) == 1
+    assert jpeg_scale(100, 1000, (64, 64)) == 1  # one side too small
+    assert jpeg_scale(480, 640, None) == 1
+
+
+def smooth(h: int, w: int) -> np.ndarray:
+    """A camera-like image (gradients, a few blocks): what JPEG is for; noise would say little about pixels."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([60 + 120 * yy / h, 50 + 150 * xx / w, 200 - 100 * (xx + yy) / (h + w)], axis=-1)
+    img[h // 4 : h // 2, w // 3 : w // 2] = (220, 40, 30)
+    return img.astype(np.uint8)
+
+
+def test_large_jpegs_decode_at_a_reduced_scale_with_their_intrinsics(models: dict[str, Path]) -> None:
+    # 128x160 JPEGs for a 32x32 model: decoded at 1/4 (32x40), then shrunk to 32x32 as before
+    ims = [encode_image(smooth(128, 160), c, "jpeg", 95) for c in CAMS]
+    k = {c: intrinsics_from_fov(128, 160, 55.0) for c in CAMS}
+    frame = FrameMessage("r", 3, 0, ims, np.arange(6.0, dtype=np.float32), k)
+    obs = frame_to_observation(frame, 1 << 20, cameras=CAMS, target=(32, 32))
+    assert all(im.shape == (32, 40, 3) for im in obs.images.values())
+    np.testing.assert_allclose(obs.intrinsics["front"], scale_intrinsics(k["front"], 40 / 160, 32 / 128))
+    full_obs = frame_to_observation(frame, 1 << 20, cameras=CAMS)
+    assert all(im.shape == (128, 160, 3) for im in full_obs.images.values())
+    fast = OnnxPolicy(models["act"], threads=1)
+    full = OnnxPolicy(models["act"], threads=1, jpeg_reduced_decode=False)
+    try:
+        # what the model is fed: the same intrinsics, pixels within JPEG rounding of the full decode's
+        a_ims, a_k, _ = fast.prepare(obs)
+        b_ims, b_k, _ = full.prepare(full_obs)
+        np.testing.assert_allclose(a_k, b_k, rtol=1e-5)
+        diff = np.abs(a_ims.astype(int) - b_ims.astype(int))
+        assert diff.mean() < 1.5 and np.percentile(diff, 99) <= 8, (diff.mean(), diff.max())
+        a, b = fast.infer_frame(frame), full.infer_frame(frame)
+        assert a.seq == b.seq == 3
+        np.testing.assert_allclose(a.actions, b.actions, atol=0.02)
+    finally:
+        fast.close()
+        full.close()
+    # PNG has no scaled decode; a truncated JPEG is refused as before
+    png = FrameMessage("r", 4, 0, [encode_image(smooth(128, 160), c, "png") for c in CAMS], frame.state, k)
+    assert frame_to_observation(png, 1 << 20, cameras=CAMS, target=(32, 32)).images["front"].shape == (
+        128,
+        160,
+        3,
+    )
+    cut = FrameMessage("r", 5, 0, [EncodedImage(c, "jpeg", ims[0].data[:-300]) for c in CAMS], frame.state, k)
+    with pytest.raises(InputError, match="truncated"):
+        frame_to_observation(cut, 1 << 20, cameras=CAMS, target=(32, 32))
 
 
 def test_frame_cameras_are_checked_before_any_image_is_decoded(policy: OnnxPolicy) -> None:
