@@ -513,3 +513,38 @@ def test_a_port_taken_before_the_first_start_is_replaced(
             assert "address already in use" in svc.log_path.read_text().lower()  # the first try hit it
         finally:
             svc.stop()
+
+
+@pytest.mark.parametrize("reduced", [True, False])
+def test_multipart_jpegs_take_the_frames_decode_path(
+    models: dict[str, Path], tmp_path: Path, reduced
+) -> None:
+    """Large multipart JPEGs decode like a protocol frame's: at a reduced scale when the setting is on, with the
+    intrinsics scaled along, so both answer what the runtime answers for the same bytes."""
+    from nr3d_serve.runtime import OnnxPolicy
+
+    yy, xx = np.mgrid[0:128, 0:160]
+    jpegs = {
+        c: encode_image(np.stack([yy + 40 * i, xx, yy // 2 + xx // 2], -1).astype(np.uint8), c, "jpeg").data
+        for i, c in enumerate(CAMS)
+    }
+    k = {c: intrinsics_from_fov(128, 160, 50.0) for c in CAMS}
+    state = np.linspace(-1, 1, 6).astype(np.float32)
+    env = {"NR3D_MODEL": str(models["act"]), "NR3D_ZENOH_ENABLED": "false"}
+    env["NR3D_JPEG_REDUCED_DECODE"] = "true" if reduced else "false"
+    with running_server(env, tmp_path / "server.log") as srv:
+        files = {c: (f"{c}.jpg", jpegs[c], "image/jpeg") for c in CAMS}
+        data = {
+            "state": json.dumps(state.tolist()),
+            "intrinsics": json.dumps({c: k[c].tolist() for c in CAMS}),
+        }
+        r = httpx.post(srv.url + "/v1/act", files=files, data=data, timeout=10)
+        assert r.status_code == 200, r.text
+        assert r.json()["timing_ms"]["decode"] > 0  # the decode is inside the timed request now
+    local = OnnxPolicy(models["act"], threads=1, jpeg_reduced_decode=reduced)
+    try:
+        frame = FrameMessage("", 0, 0, [EncodedImage(c, "jpeg", jpegs[c]) for c in CAMS], state, k)
+        want = local.infer_frame(frame).actions
+    finally:
+        local.close()
+    np.testing.assert_allclose(np.array(r.json()["actions"]), want, rtol=1e-5, atol=1e-6)
