@@ -79,6 +79,8 @@ VARIANTS: dict[str, Variant] = {
         Variant("self_attn", "fusion self-attn", {"fusion": "self_attn"}),
         Variant("implicit", "implicit intrinsics", {"fusion": "add", "intrinsics": "implicit"}),
         Variant("paper_range", "depth range (0, 1)", {"fusion": "add", "depth_range": [0.0, 1.0]}),
+        # not in the paper: the pseudo-3D branch alone, to see what the pseudo point cloud carries by itself
+        Variant("pseudo3d", "pseudo-3D branch only", {"fusion": "pseudo3d"}),
         # the paper's monocular setting: one camera (front) of the same two-camera recordings
         Variant("fused_front", "NoReal3D (add), front camera", {"fusion": "add", "cameras": ["front"]}),
         Variant("2d_front", "2D only, front camera", {"fusion": "none", "cameras": ["front"]}, False),
@@ -86,7 +88,7 @@ VARIANTS: dict[str, Variant] = {
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
-ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range")
+ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d")
 ONE_CAMERA = ("fused_front", "2d_front")
 
 

@@ -25,7 +25,7 @@ EE_NAMES: tuple[str, ...] = ("x", "y", "z", "qw", "qx", "qy", "qz", "gripper")
 EE_KINDS: tuple[str, ...] = ("continuous",) * 3 + ("quaternion",) * 4 + ("binary",)
 
 BACKBONES: tuple[str, ...] = ("cnn", "resnet18", "resnet34", "resnet50", "vit")
-FUSIONS: tuple[str, ...] = ("add", "concat", "cross_attn", "self_attn", "none")
+FUSIONS: tuple[str, ...] = ("add", "concat", "cross_attn", "self_attn", "none", "pseudo3d")
 HEADS: tuple[str, ...] = ("act", "diffusion")
 INTRINSICS_MODES: tuple[str, ...] = ("explicit", "implicit")
 NORMS: tuple[str, ...] = ("batch", "group")

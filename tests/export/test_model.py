@@ -80,10 +80,13 @@ def test_forward_and_backward_every_variant(head: str, fusion: str, intrinsics: 
     assert torch.isfinite(loss) and terms["loss"] == pytest.approx(float(loss.detach()))
     loss.backward()
     grads = {n: p.grad for n, p in policy.named_parameters()}
-    assert (
-        grads["backbone.stages.0.0.weight"] is not None
-        and grads["backbone.stages.0.0.weight"].abs().sum() > 0
-    )
+    if fusion == "pseudo3d":  # the ablation never runs its 2D encoder
+        assert grads["backbone.stages.0.0.weight"] is None
+    else:
+        assert (
+            grads["backbone.stages.0.0.weight"] is not None
+            and grads["backbone.stages.0.0.weight"].abs().sum() > 0
+        )
     if fusion != "none":
         # the 3D branch learns end to end through the depth net, without depth supervision
         assert policy.depth_net.out.weight.grad.abs().sum() > 0
@@ -383,6 +386,24 @@ def test_vit_and_cnn_feature_maps() -> None:
 
 
 # ----------------------------------------------------------------------------------------- depth
+
+
+def test_pseudo3d_fusion_reads_only_the_3d_branch() -> None:
+    """The ablation 'pseudo3d': the actions come from the pseudo point cloud alone, never from the 2D encoder."""
+    cfg = get_config("tiny")
+    policy = build_policy(dataclasses.replace(cfg.policy, fusion="pseudo3d")).eval()
+    x = torch.randint(
+        0, 256, (2, 2, 96, 128, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    k = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]]).expand(2, 2, 3, 3)
+    with torch.no_grad():
+        a = policy(x, k, torch.zeros(2, 6))
+        for q in policy.backbone.parameters():  # scrambling the 2D encoder changes nothing
+            q.add_(torch.randn_like(q))
+        assert torch.equal(a, policy(x, k, torch.zeros(2, 6)))
+        for q in policy.backbone_3d.parameters():  # the 3D encoder is what it reads
+            q.add_(torch.randn_like(q))
+        assert not torch.allclose(a, policy(x, k, torch.zeros(2, 6)))
 
 
 def test_ssi_loss_is_zero_for_an_affine_copy() -> None:

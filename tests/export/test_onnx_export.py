@@ -39,7 +39,7 @@ from nr3d_serve.spec import PolicySpec, intrinsics_from_fov
 torch.set_num_threads(1)
 
 KINDS = ("continuous",) * 5 + ("binary",)  # a Koch arm: five joints and a thresholded gripper
-FUSIONS = ("add", "concat", "cross_attn", "self_attn", "none")
+FUSIONS = ("add", "concat", "cross_attn", "self_attn", "none", "pseudo3d")
 SIZE = (32, 48)
 
 

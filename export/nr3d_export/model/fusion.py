@@ -6,6 +6,8 @@ cross_attn: F = F_2d + MHCA(F_2d, F_3d, F_3d)                  (2D queries, 3D k
 self_attn:  [T_2d', T_3d'] = SA([T_2d, T_3d]);  F = T_2d' + T_3d'  (one layer over both token sets; the two
             halves are summed back onto the grid so the output keeps the (B, C, h, w) shape)
 none:       F = F_2d                                          (2D-only baseline; the policy builds no 3D branch)
+pseudo3d:   F = F_3d                                          (ablation: the pseudo-3D branch alone; the policy
+            never runs its 2D encoder, whose weights stay as initialised)
 """
 
 from __future__ import annotations
@@ -21,6 +23,13 @@ from .layers import Attention, TransformerLayer, sine_pos_2d
 class AddFusion(nn.Module):
     def forward(self, f2: torch.Tensor, f3: torch.Tensor) -> torch.Tensor:
         return f2 + f3
+
+
+class Pseudo3DOnly(nn.Module):
+    """The pseudo-3D branch alone (an ablation): F = F_3d. ``Nr3dPolicy`` does not run the 2D encoder for it."""
+
+    def forward(self, f2: torch.Tensor | None, f3: torch.Tensor) -> torch.Tensor:
+        return f3
 
 
 class ConcatFusion(nn.Module):
@@ -84,10 +93,12 @@ def build_fusion(kind: str, channels: int, heads: int, grid: tuple[int, int]) ->
         return CrossAttnFusion(channels, _heads_for(channels, heads), grid)
     if kind == "self_attn":
         return SelfAttnFusion(channels, _heads_for(channels, heads), grid)
+    if kind == "pseudo3d":
+        return Pseudo3DOnly()
     if kind == "none":
         return None
     raise ConfigError(
-        f"unknown fusion {kind!r}; expected one of ['add', 'concat', 'cross_attn', 'self_attn', 'none']"
+        f"unknown fusion {kind!r}; expected one of ['add', 'concat', 'cross_attn', 'self_attn', 'none', 'pseudo3d']"
     )
 
 
