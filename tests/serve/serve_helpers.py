@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import struct
+import subprocess
+import sys
 import urllib.error
 import urllib.request
 import zlib
@@ -45,6 +47,17 @@ def running_server(env: dict[str, str], log_path: Path) -> Iterator[Server]:
         yield srv.wait_ready()
     finally:
         srv.stop()
+
+
+def run_bench(script: str, *args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    """``python bench/<script> ARGS`` from the repository root, output captured as text."""
+    return subprocess.run(
+        [sys.executable, str(REPO / "bench" / script), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
 
 
 def metric_value(text: str, name: str, **labels: str) -> float:

@@ -4,20 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
-from serve_helpers import REPO
+from serve_helpers import run_bench
 
 
 def run_ab(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(REPO / "bench" / "serve_ab.py"), *args],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=REPO,
-    )
+    return run_bench("serve_ab.py", *args)
 
 
 def test_ab_compares_two_running_services(models: dict[str, Path]) -> None:

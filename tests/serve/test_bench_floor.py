@@ -4,21 +4,14 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 from contract_model import build_contract_model
-from serve_helpers import REPO
+from serve_helpers import run_bench
 
 
 def run_floor(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(REPO / "bench" / "serve_floor.py"), *args],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=REPO,
-    )
+    return run_bench("serve_floor.py", *args)
 
 
 def test_floor_serves_every_variant_and_prints_its_figures(tmp_path: Path) -> None:
