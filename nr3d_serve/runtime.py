@@ -3,7 +3,7 @@
 The path of one request (one robot, one instant)::
 
     bytes (JPEG/PNG/rgb8) --decode_image--> (H0, W0, 3) uint8 --resize--> (H, W, 3) at the model's input size
-    (a JPEG of at least 2H x 2W decodes at 1/2, 1/4 or 1/8 scale, its K scaled with it: ``jpeg_scale``)
+    (a JPEG of k*H' x k*W' >= kH x kW, k in 8, 4, 2, decodes at 1/k scale, its K scaled with it: ``jpeg_scale``)
     intrinsics K (at H0 x W0) --scale_intrinsics(W/W0, H/H0)--> K at H x W
     state (S,) --validated--> float32
     -> Batcher: requests already waiting are stacked into (B, N_cam, H, W, 3) ... -> one session.run -> (B, T, A)
@@ -105,13 +105,17 @@ def image_header_size(data: bytes, fmt: str) -> tuple[int, int]:
 
 
 def jpeg_scale(height: int, width: int, target: tuple[int, int] | None) -> int:
-    """The largest of 8, 4, 2 at which a ``height`` x ``width`` JPEG still decodes to at least ``target``
-    (height, width) pixels (libjpeg rounds the scaled size up), else 1 (a full decode)."""
+    """The largest of 8, 4, 2 that divides both sides of a ``height`` x ``width`` JPEG and leaves at least
+    ``target`` (height, width) pixels, else 1 (a full decode).
+
+    Only exact divisors: libjpeg puts a point at u / k in the reduced image, and for a side k does not divide
+    it rounds the reduced size up over padding, so K scaled by the sizes would be off by up to half a reduced
+    pixel at the far edge. With k dividing both sides, reduced size / sent size is exactly 1 / k."""
     if target is None:
         return 1
     th, tw = target
     for k in (8, 4, 2):
-        if -(-height // k) >= th and -(-width // k) >= tw:
+        if height % k == 0 and width % k == 0 and height // k >= th and width // k >= tw:
             return k
     return 1
 
@@ -174,9 +178,10 @@ def decode_image_sized(
     if fmt == "png" and b"IEND" not in data[-12:]:
         raise InputError(f"{what}: PNG image is truncated (no IEND chunk)")
     k = jpeg_scale(h, w, target) if fmt == "jpeg" else 1
-    flag, want = (_IMREAD_FLAG, (h, w)) if k == 1 else (_JPEG_REDUCED[k], (-(-h // k), -(-w // k)))
+    flag = _IMREAD_FLAG if k == 1 else _JPEG_REDUCED[k]
     out = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
-    if out is None or out.shape[:2] != want:
+    # libjpeg does not scale lossless JPEGs (SOF3): they come back whole, which is as good
+    if out is None or out.shape[:2] not in {(h, w), (h // k, w // k)}:
         raise InputError(f"{what}: {fmt} image could not be decoded (corrupt data)")
     out = out if _IMREAD_COLOR != cv2.IMREAD_COLOR else cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
     return out, (h, w)
@@ -236,8 +241,9 @@ def frame_to_observation(
     intrinsics = frame.intrinsics
     for n, (im, (h0, w0)) in zip(names, decoded, strict=True):
         if intrinsics is not None and n in intrinsics and im.shape[:2] != (h0, w0):
-            k = np.asarray(intrinsics[n], dtype=np.float32)
+            k = np.asarray(intrinsics[n], dtype=np.float64)
             if k.size == 9:  # a wrong shape is refused, naming the camera, by OnnxPolicy.prepare
+                _check_k(k.reshape(3, 3), f"intrinsics for camera {n!r}")  # as sent, in the error too
                 intrinsics = dict(intrinsics)
                 intrinsics[n] = scale_intrinsics(k.reshape(3, 3), im.shape[1] / w0, im.shape[0] / h0)
     return Observation(images, frame.state, intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)

@@ -84,8 +84,9 @@ class Settings(BaseSettings):
     )
     jpeg_reduced_decode: bool = Field(
         True,
-        description="decode JPEGs at least twice the model's input size at 1/2, 1/4 or 1/8 scale (libjpeg's"
-        " scaled IDCT), never below the input size, instead of decoding them whole and then shrinking them",
+        description="decode a JPEG at 1/2, 1/4 or 1/8 scale (libjpeg's scaled IDCT) when that factor divides"
+        " both its sides and leaves it at or above the model's input size, instead of decoding it whole and"
+        " then shrinking it; its intrinsics are scaled with it",
     )
     max_frame_age_ms: float = Field(
         500.0, ge=0.0, description="frames older than this are dropped as stale (0 disables the check)"

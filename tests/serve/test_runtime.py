@@ -357,7 +357,9 @@ def test_jpeg_with_an_exif_orientation_is_taken_as_captured() -> None:
 def test_jpeg_scale_never_goes_below_the_model_input() -> None:
     assert jpeg_scale(480, 640, (224, 224)) == 2
     assert jpeg_scale(480, 640, (96, 128)) == 4  # 120x160; 1/8 would be 60x80
-    assert jpeg_scale(481, 641, (60, 80)) == 8  # libjpeg rounds up: 61x81
+    assert jpeg_scale(480, 640, (60, 80)) == 8
+    assert jpeg_scale(481, 641, (60, 80)) == 1  # 8 divides neither side: K would be off by rounding
+    assert jpeg_scale(484, 644, (60, 80)) == 4  # 4 divides both
     assert jpeg_scale(224, 224, (224, 224)) == 1
     assert jpeg_scale(100, 1000, (64, 64)) == 1  # one side too small
     assert jpeg_scale(480, 640, None) == 1
@@ -406,6 +408,13 @@ def test_large_jpegs_decode_at_a_reduced_scale_with_their_intrinsics(models: dic
     cut = FrameMessage("r", 5, 0, [EncodedImage(c, "jpeg", ims[0].data[:-300]) for c in CAMS], frame.state, k)
     with pytest.raises(InputError, match="truncated"):
         frame_to_observation(cut, 1 << 20, cameras=CAMS, target=(32, 32))
+    # a bad K is reported as sent, not as scaled for the reduced decode
+    bad = {c: k[c].copy() for c in CAMS}
+    bad["front"][1, 1] = -5.0
+    with pytest.raises(InputError, match=r"fx=\d+\.\d+, fy=-5\.0"):
+        frame_to_observation(
+            FrameMessage("r", 6, 0, ims, frame.state, bad), 1 << 20, cameras=CAMS, target=(32, 32)
+        )
 
 
 def test_frame_cameras_are_checked_before_any_image_is_decoded(policy: OnnxPolicy) -> None:
