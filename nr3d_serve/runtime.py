@@ -165,7 +165,10 @@ def decode_image_sized(
         raise InputError(f"{what}: not a JPEG or PNG image (starts with {head!r}); send JPEG, PNG or rgb8")
     if encoding is not None and encoding != fmt:
         raise InputError(f"{what}: declared encoding {encoding!r} but the bytes are {fmt}")
-    h, w = image_header_size(data, fmt)
+    try:
+        h, w = image_header_size(data, fmt)
+    except InputError as e:
+        raise InputError(f"{what}: {e}") from e
     if h <= 0 or w <= 0:
         raise InputError(f"{what}: {fmt} header declares an empty image ({w}x{h})")
     if h * w > max_pixels:

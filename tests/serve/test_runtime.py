@@ -67,6 +67,13 @@ def test_bad_images_are_refused_with_the_reason(data: bytes, encoding: str | Non
         decode_image(data, encoding, 4096 * 4096)
 
 
+def test_header_errors_name_the_camera() -> None:
+    with pytest.raises(InputError, match=r"camera 'wrist': PNG image is truncated or lacks its IHDR header"):
+        decode_image(b"\x89PNG\r\n\x1a\n" + b"\x00" * 4, None, 10**7, what="camera 'wrist'")
+    with pytest.raises(InputError, match=r"camera 'front': JPEG image is truncated: no frame header"):
+        decode_image(b"\xff\xd8\xff\xe0\x00\x04ab", None, 10**7, what="camera 'front'")
+
+
 def test_truncated_jpeg_is_refused_not_grey_filled() -> None:
     data = encode_image(rgb(1), "c", "jpeg").data
     with pytest.raises(InputError, match="truncated"):
