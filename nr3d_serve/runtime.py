@@ -3,7 +3,8 @@
 The path of one request (one robot, one instant)::
 
     bytes (JPEG/PNG/rgb8) --decode_image--> (H0, W0, 3) uint8 --resize--> (H, W, 3) at the model's input size
-    (a JPEG of k*H' x k*W' >= kH x kW, k in 8, 4, 2, decodes at 1/k scale, its K scaled with it: ``jpeg_scale``)
+    (a JPEG whose sides k = 8, 4 or 2 divides and that is at least k times the input size decodes at 1/k
+    scale, its K scaled by 1/k: ``jpeg_scale``)
     intrinsics K (at H0 x W0) --scale_intrinsics(W/W0, H/H0)--> K at H x W
     state (S,) --validated--> float32
     -> Batcher: requests already waiting are stacked into (B, N_cam, H, W, 3) ... -> one session.run -> (B, T, A)
@@ -131,9 +132,9 @@ def decode_image(
 ) -> np.ndarray:
     """JPEG/PNG bytes or packed rgb8 rows -> RGB uint8 (H, W, 3). ``encoding=None`` sniffs the format.
 
-    ``target`` (height, width): the size the image is for. A JPEG at least twice as large in both directions
-    is then decoded at 1/2, 1/4 or 1/8 scale (``jpeg_scale``), never below ``target``. Use
-    ``decode_image_sized`` to learn the size as sent.
+    ``target`` (height, width): the size the image is for. A JPEG whose sides 8, 4 or 2 divides and that
+    stays at or above ``target`` at that scale is decoded at it (``jpeg_scale``). Use ``decode_image_sized``
+    to learn the size as sent.
     """
     return decode_image_sized(data, encoding, max_pixels, height, width, what, target)[0]
 
@@ -217,8 +218,8 @@ def frame_to_observation(
     any image is decoded (the pixel limit is per image, so a frame of many images must not get that far).
     With several cameras, all but the first decode on a small shared pool while this thread decodes the
     first: OpenCV releases the GIL, so two 224x224 JPEGs take the time of one when a second core is free.
-    ``target``: the model's input (height, width); JPEGs at least twice that size decode at a reduced scale
-    (``decode_image``), and the intrinsics sent for them are scaled to the decoded size.
+    ``target``: the model's input (height, width); large JPEGs then decode at a reduced scale
+    (``jpeg_scale``), and the intrinsics sent for them are scaled to the decoded size.
     """
     names = [im.camera for im in frame.images]
     dup = sorted({n for n in names if names.count(n) > 1})
