@@ -241,9 +241,9 @@ def frame_to_observation(
         decoded = [first, *(f.result() for f in futures)]
     else:
         decoded = [one(im) for im in ims]
-    images = {n: im for n, (im, _sent) in zip(names, decoded, strict=True)}
-    intrinsics = frame.intrinsics
+    images, intrinsics = {}, frame.intrinsics
     for n, (im, (h0, w0)) in zip(names, decoded, strict=True):
+        images[n] = im
         if intrinsics is not None and n in intrinsics and im.shape[:2] != (h0, w0):
             k = np.asarray(intrinsics[n], dtype=np.float64)
             if k.size == 9:  # a wrong shape is refused, naming the camera, by OnnxPolicy.prepare

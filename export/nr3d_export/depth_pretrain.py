@@ -51,7 +51,12 @@ def align_scale_shift(
     2x2 normal equations cancel catastrophically in float32 when the prediction's offset is large beside its
     spread, and the loss would then stop being zero for an affine copy of the target.
     """
-    p_mean, g_mean, var, _var_g, cov, _n = _moments(pred, target, mask)
+    return _align(_moments(pred, target, mask))
+
+
+def _align(moments: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(|s|, t) from ``_moments`` (``align_scale_shift``)."""
+    p_mean, g_mean, var, _var_g, cov, _n = moments
     ok = _scalable(p_mean, var)
     s = torch.where(ok, cov / torch.where(ok, var, torch.ones_like(var)), torch.zeros_like(var)).abs()
     return s, g_mean - s * p_mean
@@ -80,12 +85,13 @@ def ssi_loss(
         )
     if mask is None:
         mask = torch.ones_like(target, dtype=torch.bool)
-    s, t = align_scale_shift(pred, target, mask)
+    moments = _moments(pred, target, mask)  # once, for the alignment and the sign term
+    s, t = _align(moments)
     aligned = s.view(-1, 1, 1) * pred + t.view(-1, 1, 1)
     err = (aligned - target).abs() if kind == "l1" else (aligned - target).pow(2)
     m = mask.float()
     loss = (err * m).sum() / m.sum().clamp(min=1.0)
-    p_mean, _g_mean, var_p, var_g, cov, n = _moments(pred, target, mask)
+    p_mean, _g_mean, var_p, var_g, cov, n = moments
     ok = _scalable(p_mean, var_p) & (var_g > 0)
     denom = torch.where(ok, (var_p * var_g).sqrt(), torch.ones_like(var_p))
     rho = torch.where(ok, cov / denom, torch.zeros_like(cov))

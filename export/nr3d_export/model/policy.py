@@ -225,13 +225,11 @@ class Nr3dPolicy(nn.Module):
     def encode_images(self, images: torch.Tensor, intrinsics: torch.Tensor | None) -> torch.Tensor:
         """uint8 (B, N, H, W, 3) -> fused features (B, N, C, h, w)."""
         rgb = self._rgb(images)
-        if self.cfg.fusion == "pseudo3d":  # the ablation without the 2D encoder's features
-            f = self.fusion(None, self.backbone_3d(self._points(rgb, images, intrinsics)))
-        else:
-            f = self.backbone(rgb)  # (B*N, C, h, w)
-            if self.fusion is not None:
-                f3 = self.backbone_3d(self._points(rgb, images, intrinsics))  # (B*N, C, h, w)
-                f = self.fusion(f, f3)
+        # (B*N, C, h, w); the "pseudo3d" ablation never runs the 2D encoder
+        f = None if self.cfg.fusion == "pseudo3d" else self.backbone(rgb)
+        if self.fusion is not None:
+            f3 = self.backbone_3d(self._points(rgb, images, intrinsics))  # (B*N, C, h, w)
+            f = self.fusion(f, f3)
         return f.reshape(-1, len(self.cfg.cameras), *f.shape[1:])  # (B, N, C, h, w)
 
     def pseudo_points(self, images: torch.Tensor, intrinsics: torch.Tensor | None) -> torch.Tensor:
