@@ -81,6 +81,11 @@ VARIANTS: dict[str, Variant] = {
         Variant("paper_range", "depth range (0, 1)", {"fusion": "add", "depth_range": [0.0, 1.0]}),
         # not in the paper: the pseudo-3D branch alone, to see what the pseudo point cloud carries by itself
         Variant("pseudo3d", "pseudo-3D branch only", {"fusion": "pseudo3d"}),
+        # not in the paper: the fused policy with half the training samples' 2D features dropped, so its head
+        # cannot learn to read the layout from the RGB features alone (a fused policy that does)
+        Variant(
+            "fused_bd", "NoReal3D (add), 2D branch dropout 0.5", {"fusion": "add", "branch_dropout": 0.5}
+        ),
         # the paper's monocular setting: one camera (front) of the same two-camera recordings
         Variant("fused_front", "NoReal3D (add), front camera", {"fusion": "add", "cameras": ["front"]}),
         Variant("2d_front", "2D only, front camera", {"fusion": "none", "cameras": ["front"]}, False),
@@ -88,7 +93,7 @@ VARIANTS: dict[str, Variant] = {
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
-ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d")
+ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d", "fused_bd")
 ONE_CAMERA = ("fused_front", "2d_front")
 
 

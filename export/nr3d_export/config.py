@@ -97,6 +97,9 @@ class PolicyConfig:
     pretrained: str | None = None  # local torchvision/R3M-style state dict for the 2D ResNet (never fetched)
     # --- 3DStructureFormer (paper Sec. 3.1) ---
     fusion: str = "add"  # the paper's best; "none" = 2D-only baseline (no depth net, no 3D branch)
+    # training only: the chance that a sample's 2D features are zeroed before fusion, so the head must act from
+    # the pseudo-3D branch alone on that sample (modality dropout); 0 = off. Inference never drops.
+    branch_dropout: float = 0.0
     intrinsics: str = "explicit"  # "implicit": learnable focal length from a field-of-view prior
     fov_deg: float | None = (
         None  # vertical FoV: implicit-mode prior, or explicit-mode intrinsics when a dataset has none
@@ -181,6 +184,14 @@ class PolicyConfig:
         if self.pretrained is not None and not self.backbone.startswith("resnet"):
             _fail(s, "pretrained", self.pretrained, f"None for backbone {self.backbone!r} (ResNets only)")
         _check_choice(s, "fusion", self.fusion, FUSIONS)
+        _check_float(s, "branch_dropout", self.branch_dropout, 0.0, 1.0, False, True)
+        if self.branch_dropout > 0 and self.fusion in ("none", "pseudo3d"):
+            _fail(
+                s,
+                "branch_dropout",
+                self.branch_dropout,
+                f"0 with fusion {self.fusion!r} (it drops the 2D features of a fused policy)",
+            )
         _check_choice(s, "intrinsics", self.intrinsics, INTRINSICS_MODES)
         if self.fov_deg is not None:
             _check_float(s, "fov_deg", self.fov_deg, 0.0, 180.0, True, True)

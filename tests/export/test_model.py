@@ -581,12 +581,43 @@ def test_presets_and_round_trip(tmp_path) -> None:
         ({"hidden_dim": 30, "n_heads": 4}, "hidden_dim = 30"),
         ({"depth_scale": 0}, "depth_scale = 0"),
         ({"depth_scale": 5}, "divides the image size (96, 128)"),
+        ({"branch_dropout": 1.0}, "branch_dropout = 1.0"),
+        ({"branch_dropout": 0.5, "fusion": "none"}, "0 with fusion 'none'"),
     ],
 )
 def test_config_validation_quotes_the_bad_value(overrides: dict, quoted: str) -> None:
     with pytest.raises(ConfigError) as e:
         get_config("tiny", **overrides)
     assert quoted in str(e.value)
+
+
+def test_branch_dropout_drops_whole_samples_2d_features_in_training_only() -> None:
+    """branch_dropout: in training some samples' features are the pseudo-3D branch's alone, for every camera of
+    the sample; the others, and every sample in eval (what is exported), are the fused sum."""
+    torch.manual_seed(0)
+    cfg = small_cfg("act", branch_dropout=0.5)
+    policy = build_policy(cfg)
+    batch = make_batch(cfg, b=16)
+    images, k = batch["images"], batch["intrinsics"]
+    n = len(cfg.cameras)
+    with torch.no_grad():
+        policy.eval()
+        rgb = policy._rgb(images)
+        f2 = policy.backbone(rgb).reshape(16, n, -1)
+        f3 = policy.backbone_3d(policy._points(rgb, images, k)).reshape(16, n, -1)
+        assert torch.allclose(policy.encode_images(images, k).reshape(16, n, -1), f2 + f3, atol=1e-5)
+        # eval-mode BatchNorm keeps the branches' features as above while the policy is in training mode
+        policy.train()
+        for m in policy.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm | torch.nn.Dropout):
+                m.eval()
+        f = policy.encode_images(images, k).reshape(16, n, -1)
+    only_3d = [torch.allclose(f[i], f3[i], atol=1e-5) for i in range(16)]
+    fused = [torch.allclose(f[i], f2[i] + f3[i], atol=1e-5) for i in range(16)]
+    assert all(
+        a != b for a, b in zip(only_3d, fused, strict=True)
+    )  # each sample one or the other, all cameras
+    assert 3 <= sum(only_3d) <= 13
 
 
 def test_config_names_and_dataset_without_intrinsics(tmp_path) -> None:

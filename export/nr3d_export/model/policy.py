@@ -229,8 +229,15 @@ class Nr3dPolicy(nn.Module):
         f = None if self.cfg.fusion == "pseudo3d" else self.backbone(rgb)
         if self.fusion is not None:
             f3 = self.backbone_3d(self._points(rgb, images, intrinsics))  # (B*N, C, h, w)
+            if f is not None and self.training and self.cfg.branch_dropout > 0:
+                f = f * self._keep_2d(images.shape[0], f)
             f = self.fusion(f, f3)
         return f.reshape(-1, len(self.cfg.cameras), *f.shape[1:])  # (B, N, C, h, w)
+
+    def _keep_2d(self, batch: int, f: torch.Tensor) -> torch.Tensor:
+        """Branch dropout: a (B*N, 1, 1, 1) mask, 0 for every camera of a sample whose 2D features are dropped."""
+        keep = (torch.rand(batch, 1, 1, 1, device=f.device) >= self.cfg.branch_dropout).to(f.dtype)
+        return keep.repeat_interleave(len(self.cfg.cameras), dim=0)
 
     def pseudo_points(self, images: torch.Tensor, intrinsics: torch.Tensor | None) -> torch.Tensor:
         """The pseudo point cloud of every camera, (B, N, 3, H, W) (for visualisation)."""
