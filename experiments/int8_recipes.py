@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import tempfile
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from paper_claim import mcnemar_p  # beside this script: sys.path[0] when run as python experiments/...
 
 
 def recipes(base: Any, calib_frames: int) -> dict[str, tuple[Any, int]]:
@@ -71,10 +71,7 @@ def mcnemar(
     in ``b`` (under ``labels``), and p."""
     only_a = sum(x and not y for x, y in zip(a, b, strict=True))
     only_b = sum(y and not x for x, y in zip(a, b, strict=True))
-    n = only_a + only_b
-    k = min(only_a, only_b)
-    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-    return {labels[0]: only_a, labels[1]: only_b, "p_two_sided": round(p, 4)}
+    return {labels[0]: only_a, labels[1]: only_b, "p_two_sided": round(mcnemar_p(only_a, only_b), 4)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -638,6 +638,13 @@ def two_proportion_z(a: dict[str, Any], b: dict[str, Any]) -> float:
     return (a["success_rate"] - b["success_rate"]) / se if se > 0 else 0.0
 
 
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p of paired outcomes: ``only_a`` pairs where only the first succeeded, ``only_b``
+    where only the second did (a binomial test of the split at 1/2)."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+
+
 def pooled(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Several evaluations of one policy kind as one: successes and episodes summed."""
     k, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
@@ -786,6 +793,7 @@ def longer_section(
             f"| **mean** ({len(complete)} tasks, pooled seeds) | | **{mf:.3f}** | **{mb:.3f}** | **{mf - mb:+.3f}** | |"
         )
     lines += int8_lines(results2, tasks)
+    lines += variant_lines({longer: results2, **seeded})
     entries = Log(longer).entries
     out = [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
     for tree in longer_seeds:
@@ -797,6 +805,69 @@ def longer_section(
 def train_seed(tree: Path, task: str) -> int:
     """The training seed a tree's fused config of ``task`` used."""
     return int(json.loads((tree / "configs" / f"{task}_fused.json").read_text())["train"]["seed"])
+
+
+def exact_mcnemar(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int, float] | None:
+    """Paired comparison of two policies on the same episodes (from their rows): the successes only ``a`` had,
+    only ``b`` had, and the two-sided exact McNemar p of that split; None without common episode rows."""
+    wa, wb = ({r["seed"]: bool(r["success"]) for r in x.get("rows", [])} for x in (a, b))
+    common = wa.keys() & wb.keys()
+    if not common:
+        return None
+    n10 = sum(wa[s] and not wb[s] for s in common)
+    n01 = sum(wb[s] and not wa[s] for s in common)
+    return n10, n01, mcnemar_p(n10, n01)
+
+
+def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> list[str]:
+    """The ablation variants trained in these trees (same steps, each tree its own training seed) against the
+    same tree's 2D-only policy on the same episodes, and pooled over the seeds that have both."""
+    rows, pools = [], {}
+    for t in TASKS:
+        for v in ABLATIONS:
+            pairs = [
+                (tree, res[(t, v)], res[(t, "2d")])
+                for tree, res in trees.items()
+                if (t, v) in res and (t, "2d") in res
+            ]
+            for tree, a, b in pairs:
+                m = exact_mcnemar(a, b)
+                paired = f"{m[0]} / {m[1]} (p ≈ {m[2]:.2g})" if m else "–"
+                fused = trees[tree].get((t, "fused"))
+                rows.append(
+                    f"| {t} | {train_seed(tree, t)} | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} | {paired} | {fmt(fused)} |"
+                )
+            if len(pairs) > 1:
+                a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+                seeds = ", ".join(str(train_seed(x[0], t)) for x in pairs)
+                rows.append(
+                    f"| {t} | **pooled** ({seeds}) | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) | | |"
+                )
+            if pairs:
+                pools.setdefault(v, {})[t] = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+    if not rows:
+        return []
+    out = [
+        "",
+        "Ablation variants trained as long, each against the 2D-only policy of its own tree and training seed",
+        "on the same eval layouts (paired: the layouts only the variant solved / only the 2D-only policy solved,",
+        "exact McNemar p):",
+        "",
+        "| task | training seed | variant | variant fp32 | 2D only fp32 | variant − 2D | paired | NoReal3D (add) fp32 |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+    for v, per_task in pools.items():
+        if len(per_task) > 1:
+            ma = float(np.mean([x[0]["success_rate"] for x in per_task.values()]))
+            mb = float(np.mean([x[1]["success_rate"] for x in per_task.values()]))
+            out.append(
+                f"| **mean** ({len(per_task)} tasks) | | {VARIANTS[v].label} | **{ma:.3f}** | **{mb:.3f}** |"
+                f" **{ma - mb:+.3f}** | | |"
+            )
+    return out
 
 
 def int8_lines(results: dict[tuple[str, str], dict[str, Any]], tasks: Sequence[str]) -> list[str]:

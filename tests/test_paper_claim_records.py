@@ -160,6 +160,35 @@ def test_the_longer_records_beside_a_tree_are_found(pc, tmp_path):
     assert pc.default_longer(records) == records.parent / "claim_long"
 
 
+def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(pc, tmp_path):
+    def res(wins: list[bool]) -> dict:
+        rows = [{"seed": 1_000_000 + i, "success": w} for i, w in enumerate(wins)]
+        return {
+            "episodes": len(wins),
+            "successes": sum(wins),
+            "success_rate": sum(wins) / len(wins),
+            "rows": rows,
+        }
+
+    trees = {}
+    for seed, variant_wins in ((1, [True] * 6 + [False] * 2), (2, [True] * 2 + [False] * 6)):
+        tree = tmp_path / f"claim_long_seed{seed}"
+        cfg = pc.variant_config("stack_cube", pc.VARIANTS["fused"], pc.Recipe(steps=30, seed=seed))
+        pc.write_json(tree / "configs" / "stack_cube_fused.json", cfg)
+        trees[tree] = {("stack_cube", "pseudo3d"): res(variant_wins), ("stack_cube", "2d"): res([False] * 8)}
+    text = "\n".join(pc.variant_lines(trees))
+    # seed 1: 6 layouts only the variant solved, none only 2D: exact p = 2 / 2^6
+    assert (
+        "| stack_cube | 1 | pseudo-3D branch only | **0.75** (6/8;" in text
+        and "| 6 / 0 (p ≈ 0.031) |" in text
+    )
+    assert "| stack_cube | **pooled** (1, 2) | pseudo-3D branch only | **0.50** (8/16;" in text
+    assert (
+        pc.variant_lines({t: {("stack_cube", "2d"): r[("stack_cube", "2d")]} for t, r in trees.items()}) == []
+    )
+    assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
+
+
 def test_the_longer_section_sets_int8_against_fp32_on_the_same_episodes(pc):
     def res(wins: list[bool]) -> dict:
         rows = [{"seed": 1_000_000 + i, "success": w} for i, w in enumerate(wins)]
@@ -181,6 +210,9 @@ def test_the_longer_section_sets_int8_against_fp32_on_the_same_episodes(pc):
 
 
 def _int8_recipes():
+    # the script imports paper_claim from its own directory, as it does when run as python experiments/...
+    if str(REPO / "experiments") not in sys.path:
+        sys.path.insert(0, str(REPO / "experiments"))
     spec = importlib.util.spec_from_file_location("int8_recipes", REPO / "experiments" / "int8_recipes.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
