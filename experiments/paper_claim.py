@@ -834,16 +834,19 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
                 m = exact_mcnemar(a, b)
                 paired = f"{m[0]} / {m[1]} (p ≈ {m[2]:.2g})" if m else "–"
                 fused = trees[tree].get((t, "fused"))
+                vls = " / ".join(
+                    f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in (v, "2d"))
+                )
                 rows.append(
                     f"| {t} | {train_seed(tree, t)} | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
-                    f" {a['success_rate'] - b['success_rate']:+.2f} | {paired} | {fmt(fused)} |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} | {paired} | {fmt(fused)} | {vls} |"
                 )
             if len(pairs) > 1:
                 a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
                 seeds = ", ".join(str(train_seed(x[0], t)) for x in pairs)
                 rows.append(
                     f"| {t} | **pooled** ({seeds}) | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
-                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) | | |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) | | | |"
                 )
             if pairs:
                 pools.setdefault(v, {})[t] = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
@@ -855,8 +858,9 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
         "on the same eval layouts (paired: the layouts only the variant solved / only the 2D-only policy solved,",
         "exact McNemar p):",
         "",
-        "| task | training seed | variant | variant fp32 | 2D only fp32 | variant − 2D | paired | NoReal3D (add) fp32 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | training seed | variant | variant fp32 | 2D only fp32 | variant − 2D | paired | NoReal3D (add) fp32"
+        " | validation loss variant / 2D |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
     for v, per_task in pools.items():
@@ -865,7 +869,7 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
             mb = float(np.mean([x[1]["success_rate"] for x in per_task.values()]))
             out.append(
                 f"| **mean** ({len(per_task)} tasks) | | {VARIANTS[v].label} | **{ma:.3f}** | **{mb:.3f}** |"
-                f" **{ma - mb:+.3f}** | | |"
+                f" **{ma - mb:+.3f}** | | | |"
             )
     return out
 
