@@ -160,16 +160,18 @@ def test_the_longer_records_beside_a_tree_are_found(pc, tmp_path):
     assert pc.default_longer(records) == records.parent / "claim_long"
 
 
-def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(pc, tmp_path):
-    def res(wins: list[bool]) -> dict:
-        rows = [{"seed": 1_000_000 + i, "success": w} for i, w in enumerate(wins)]
-        return {
-            "episodes": len(wins),
-            "successes": sum(wins),
-            "success_rate": sum(wins) / len(wins),
-            "rows": rows,
-        }
+def res(wins: list[bool]) -> dict:
+    """An evaluation record of these outcomes, one episode row each (eval-split seeds)."""
+    rows = [{"seed": 1_000_000 + i, "success": w} for i, w in enumerate(wins)]
+    return {
+        "episodes": len(wins),
+        "successes": sum(wins),
+        "success_rate": sum(wins) / len(wins),
+        "rows": rows,
+    }
 
+
+def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(pc, tmp_path):
     trees = {}
     for seed, variant_wins in ((1, [True] * 6 + [False] * 2), (2, [True] * 2 + [False] * 6)):
         tree = tmp_path / f"claim_long_seed{seed}"
@@ -190,15 +192,6 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
 
 
 def test_the_longer_section_sets_int8_against_fp32_on_the_same_episodes(pc):
-    def res(wins: list[bool]) -> dict:
-        rows = [{"seed": 1_000_000 + i, "success": w} for i, w in enumerate(wins)]
-        return {
-            "episodes": len(wins),
-            "successes": sum(wins),
-            "success_rate": sum(wins) / len(wins),
-            "rows": rows,
-        }
-
     results = {
         ("place_in_bin", "fused"): res([True, True, False, False]),
         ("place_in_bin", "fused.int8"): res([True, False, True, False]),
