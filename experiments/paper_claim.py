@@ -82,7 +82,7 @@ VARIANTS: dict[str, Variant] = {
         # not in the paper: the pseudo-3D branch alone, to see what the pseudo point cloud carries by itself
         Variant("pseudo3d", "pseudo-3D branch only", {"fusion": "pseudo3d"}),
         # not in the paper: the fused policy with half the training samples' 2D features dropped, so its head
-        # cannot learn to read the layout from the RGB features alone (a fused policy that does)
+        # cannot rely on the RGB features alone (the plain fused policies do: experiments/branch_probe.py)
         Variant(
             "fused_bd", "NoReal3D (add), 2D branch dropout 0.5", {"fusion": "add", "branch_dropout": 0.5}
         ),
@@ -841,15 +841,16 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
                     f"| {t} | {train_seed(tree, t)} | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
                     f" {a['success_rate'] - b['success_rate']:+.2f} | {paired} | {fmt(fused)} | {vls} |"
                 )
+            if not pairs:
+                continue
+            a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+            pools.setdefault(v, {})[t] = a, b
             if len(pairs) > 1:
-                a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
                 seeds = ", ".join(str(train_seed(x[0], t)) for x in pairs)
                 rows.append(
                     f"| {t} | **pooled** ({seeds}) | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
                     f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) | | | |"
                 )
-            if pairs:
-                pools.setdefault(v, {})[t] = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
     if not rows:
         return []
     out = [
@@ -890,13 +891,8 @@ def int8_lines(results: dict[tuple[str, str], dict[str, Any]], tasks: Sequence[s
     ]
     for t in both:
         f, q = results[(t, "fused")], results[(t, "fused.int8")]
-        wins = [{r["seed"]: bool(r["success"]) for r in x.get("rows", [])} for x in (f, q)]
-        common = wins[0].keys() & wins[1].keys()
-        only = (
-            f"{sum(wins[0][s] and not wins[1][s] for s in common)} / {sum(wins[1][s] and not wins[0][s] for s in common)}"
-            if common
-            else "–"
-        )
+        m = exact_mcnemar(f, q)
+        only = f"{m[0]} / {m[1]}" if m else "–"
         out.append(f"| {t} | {fmt(f)} | {fmt(q)} | {q['success_rate'] - f['success_rate']:+.2f} | {only} |")
     return out
 
