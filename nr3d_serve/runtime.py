@@ -129,27 +129,14 @@ def decode_image(
     width: int = 0,
     what: str = "image",
     target: tuple[int, int] | None = None,
-) -> np.ndarray:
-    """JPEG/PNG bytes or packed rgb8 rows -> RGB uint8 (H, W, 3). ``encoding=None`` sniffs the format.
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """JPEG/PNG bytes or packed rgb8 rows -> (RGB uint8 (h, w, 3), the (height, width) of the image as sent).
+    ``encoding=None`` sniffs the format.
 
     ``target`` (height, width): the size the image is for. A JPEG whose sides 8, 4 or 2 divides and that
-    stays at or above ``target`` at that scale is decoded at it (``jpeg_scale``). Use ``decode_image_sized``
-    to learn the size as sent.
+    stays at or above ``target`` at that scale is decoded at it (``jpeg_scale``), so the array is smaller than
+    the size as sent by that factor; every other image is decoded whole.
     """
-    return decode_image_sized(data, encoding, max_pixels, height, width, what, target)[0]
-
-
-def decode_image_sized(
-    data: bytes,
-    encoding: str | None,
-    max_pixels: int,
-    height: int = 0,
-    width: int = 0,
-    what: str = "image",
-    target: tuple[int, int] | None = None,
-) -> tuple[np.ndarray, tuple[int, int]]:
-    """``decode_image``, and the (height, width) of the image as sent (larger than the array's after a scaled
-    JPEG decode)."""
     if encoding == "rgb8":
         if height <= 0 or width <= 0:
             raise InputError(f"{what}: rgb8 needs a positive height and width, got {height}x{width}")
@@ -230,9 +217,7 @@ def frame_to_observation(
 
     def one(im: EncodedImage) -> tuple[np.ndarray, tuple[int, int]]:
         enc = im.encoding or None  # "" (multipart parts): sniffed
-        return decode_image_sized(
-            im.data, enc, max_pixels, im.height, im.width, f"camera {im.camera!r}", target
-        )
+        return decode_image(im.data, enc, max_pixels, im.height, im.width, f"camera {im.camera!r}", target)
 
     ims = frame.images
     if parallel and len(ims) > 1:

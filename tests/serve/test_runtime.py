@@ -64,26 +64,26 @@ def test_image_headers_are_read_without_decoding() -> None:
 )
 def test_bad_images_are_refused_with_the_reason(data: bytes, encoding: str | None, match: str) -> None:
     with pytest.raises(InputError, match=match):
-        decode_image(data, encoding, 4096 * 4096)
+        decode_image(data, encoding, 4096 * 4096)[0]
 
 
 def test_header_errors_name_the_camera() -> None:
     with pytest.raises(InputError, match=r"camera 'wrist': PNG image is truncated or lacks its IHDR header"):
-        decode_image(b"\x89PNG\r\n\x1a\n" + b"\x00" * 4, None, 10**7, what="camera 'wrist'")
+        decode_image(b"\x89PNG\r\n\x1a\n" + b"\x00" * 4, None, 10**7, what="camera 'wrist'")[0]
     with pytest.raises(InputError, match=r"camera 'front': JPEG image is truncated: no frame header"):
-        decode_image(b"\xff\xd8\xff\xe0\x00\x04ab", None, 10**7, what="camera 'front'")
+        decode_image(b"\xff\xd8\xff\xe0\x00\x04ab", None, 10**7, what="camera 'front'")[0]
 
 
 def test_truncated_jpeg_is_refused_not_grey_filled() -> None:
     data = encode_image(rgb(1), "c", "jpeg").data
     with pytest.raises(InputError, match="truncated"):
-        decode_image(data[: len(data) // 2], "jpeg", 10**7)
-    assert decode_image(data, "jpeg", 10**7).shape == (48, 64, 3)
+        decode_image(data[: len(data) // 2], "jpeg", 10**7)[0]
+    assert decode_image(data, "jpeg", 10**7)[0].shape == (48, 64, 3)
 
 
 def test_png_decodes_exactly_as_rgb() -> None:
     im = rgb(2)
-    np.testing.assert_array_equal(decode_image(encode_image(im, "c", "png").data, "png", 10**7), im)
+    np.testing.assert_array_equal(decode_image(encode_image(im, "c", "png").data, "png", 10**7)[0], im)
 
 
 def test_answer_uses_resized_images_and_scaled_intrinsics(
@@ -356,9 +356,9 @@ def test_jpeg_with_an_exif_orientation_is_taken_as_captured() -> None:
     tiff = b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHIHH", 0x0112, 3, 1, 6, 0) + b"\x00" * 4
     app1 = b"Exif\x00\x00" + tiff
     tagged = data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:]
-    out = decode_image(tagged, "jpeg", 1 << 20, what="front")
+    out = decode_image(tagged, "jpeg", 1 << 20, what="front")[0]
     assert out.shape == (48, 80, 3)  # not rotated to 80x48 (nor refused as corrupt)
-    np.testing.assert_array_equal(out, decode_image(data, "jpeg", 1 << 20, what="front"))
+    np.testing.assert_array_equal(out, decode_image(data, "jpeg", 1 << 20, what="front")[0])
 
 
 def test_jpeg_scale_never_goes_below_the_model_input() -> None:
