@@ -844,12 +844,14 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
             if not pairs:
                 continue
             a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
-            pools.setdefault(v, {})[t] = a, b
+            splits = [m for m in (exact_mcnemar(x[1], x[2]) for x in pairs) if m]
+            pools.setdefault(v, {})[t] = a, b, splits
             if len(pairs) > 1:
                 seeds = ", ".join(str(train_seed(x[0], t)) for x in pairs)
                 rows.append(
                     f"| {t} | **pooled** ({seeds}) | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
-                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) | | | |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) |"
+                    f" {summed_split(splits)} | | |"
                 )
     if not rows:
         return []
@@ -857,7 +859,9 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
         "",
         "Ablation variants trained as long, each against the 2D-only policy of its own tree and training seed",
         "on the same eval layouts (paired: the layouts only the variant solved / only the 2D-only policy solved,",
-        "exact McNemar p):",
+        "exact McNemar p; on the pooled and mean rows the splits of every seed summed, each seed's layouts a",
+        "stratum of matched pairs. That p asks whether these trained policies differ on such layouts; with",
+        "two or three seeds it cannot say how far another training seed would move them):",
         "",
         "| task | training seed | variant | variant fp32 | 2D only fp32 | variant − 2D | paired | NoReal3D (add) fp32"
         " | validation loss variant / 2D |",
@@ -868,11 +872,21 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
         if len(per_task) > 1:
             ma = float(np.mean([x[0]["success_rate"] for x in per_task.values()]))
             mb = float(np.mean([x[1]["success_rate"] for x in per_task.values()]))
+            splits = [m for x in per_task.values() for m in x[2]]
             out.append(
                 f"| **mean** ({len(per_task)} tasks) | | {VARIANTS[v].label} | **{ma:.3f}** | **{mb:.3f}** |"
-                f" **{ma - mb:+.3f}** | | | |"
+                f" **{ma - mb:+.3f}** | {summed_split(splits)} | | |"
             )
     return out
+
+
+def summed_split(splits: Sequence[tuple[int, int, float]]) -> str:
+    """Paired splits of several evaluations (different seeds or tasks) summed into one, with the exact McNemar p
+    of the sum (under the null each discordant layout is a fair coin whatever its stratum); "" without any."""
+    if not splits:
+        return ""
+    n10, n01 = sum(m[0] for m in splits), sum(m[1] for m in splits)
+    return f"{n10} / {n01} (p ≈ {mcnemar_p(n10, n01):.2g})"
 
 
 def int8_lines(results: dict[tuple[str, str], dict[str, Any]], tasks: Sequence[str]) -> list[str]:

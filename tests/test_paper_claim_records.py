@@ -175,16 +175,27 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     trees = {}
     for seed, variant_wins in ((1, [True] * 6 + [False] * 2), (2, [True] * 2 + [False] * 6)):
         tree = tmp_path / f"claim_long_seed{seed}"
-        cfg = pc.variant_config("stack_cube", pc.VARIANTS["fused"], pc.Recipe(steps=30, seed=seed))
-        pc.write_json(tree / "configs" / "stack_cube_fused.json", cfg)
+        for task in ("stack_cube", "place_in_bin"):
+            cfg = pc.variant_config(task, pc.VARIANTS["fused"], pc.Recipe(steps=30, seed=seed))
+            pc.write_json(tree / "configs" / f"{task}_fused.json", cfg)
         trees[tree] = {("stack_cube", "pseudo3d"): res(variant_wins), ("stack_cube", "2d"): res([False] * 8)}
+    # place_in_bin in seed 1's tree only: the 2D-only policy solves the one layout the variant does not
+    trees[tmp_path / "claim_long_seed1"] |= {
+        ("place_in_bin", "pseudo3d"): res([False] * 8),
+        ("place_in_bin", "2d"): res([True] + [False] * 7),
+    }
     text = "\n".join(pc.variant_lines(trees))
     # seed 1: 6 layouts only the variant solved, none only 2D: exact p = 2 / 2^6
     assert (
         "| stack_cube | 1 | pseudo-3D branch only | **0.75** (6/8;" in text
         and "| 6 / 0 (p ≈ 0.031) |" in text
     )
-    assert "| stack_cube | **pooled** (1, 2) | pseudo-3D branch only | **0.50** (8/16;" in text
+    # pooled over the seeds, the splits 6 / 0 and 2 / 0 sum to 8 / 0: exact p = 2 / 2^8
+    pooled_row = next(x for x in text.splitlines() if x.startswith("| stack_cube | **pooled** (1, 2) |"))
+    assert "| pseudo-3D branch only | **0.50** (8/16;" in pooled_row and "| 8 / 0 (p ≈ 0.0078) |" in pooled_row
+    # over both tasks 8 / 1: exact p = 2 (1 + 9) / 2^9
+    mean_row = next(x for x in text.splitlines() if x.startswith("| **mean** (2 tasks) |"))
+    assert "| 8 / 1 (p ≈ 0.039) |" in mean_row
     assert (
         pc.variant_lines({t: {("stack_cube", "2d"): r[("stack_cube", "2d")]} for t, r in trees.items()}) == []
     )
