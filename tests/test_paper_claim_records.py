@@ -192,7 +192,9 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     )
     # pooled over the seeds, the splits 6 / 0 and 2 / 0 sum to 8 / 0: exact p = 2 / 2^8
     pooled_row = next(x for x in text.splitlines() if x.startswith("| stack_cube | **pooled** (1, 2) |"))
-    assert "| pseudo-3D branch only | **0.50** (8/16;" in pooled_row and "| 8 / 0 (p ≈ 0.0078) |" in pooled_row
+    assert (
+        "| pseudo-3D branch only | **0.50** (8/16;" in pooled_row and "| 8 / 0 (p ≈ 0.0078) |" in pooled_row
+    )
     # over both tasks 8 / 1: exact p = 2 (1 + 9) / 2^9
     mean_row = next(x for x in text.splitlines() if x.startswith("| **mean** (2 tasks) |"))
     assert "| 8 / 1 (p ≈ 0.039) |" in mean_row
