@@ -658,55 +658,105 @@ def fmt(res: dict[str, Any] | None) -> str:
     return f"**{res['success_rate']:.2f}** ({res['successes']}/{res['episodes']}; {lo:.2f}–{hi:.2f})"
 
 
+SERIES = (
+    "fused",
+    "2d",
+    "fused.int8",
+    *ABLATIONS,
+    *ONE_CAMERA,
+)  # bar order; each keeps one colour in both panels
+SERIES_LABELS = {"fused": "NoReal3D (add)", "2d": "2D only", "fused.int8": "NoReal3D (add), int8"}
+
+
+def series_label(key: str) -> str:
+    return SERIES_LABELS.get(key) or VARIANTS[key].label
+
+
+def longer_bars(
+    trees: dict[Path, dict[tuple[str, str], dict[str, Any]]],
+) -> dict[str, tuple[list[int], dict[str, dict[str, Any]]]]:
+    """The bars of the longer-training panel, per task: the training seeds used and each policy kind's
+    evaluations pooled over them. Every bar of a task stands on the same seeds: the trees (one per seed) that
+    have fused, 2D-only and every ablation trained there for that task, or, where the ablations ran on seeds
+    no tree shares, fused and 2D-only alone."""
+    out = {}
+    for t in TASKS:
+        base = [tree for tree, res in trees.items() if (t, "fused") in res and (t, "2d") in res]
+        if not base:
+            continue
+        extra = [v for v in ABLATIONS if any((t, v) in trees[tree] for tree in base)]
+        both = [tree for tree in base if all((t, v) in trees[tree] for v in extra)]
+        keys = ["fused", "2d", *extra] if both else ["fused", "2d"]
+        used = both or base
+        out[t] = (
+            sorted(train_seed(tree, t) for tree in used),
+            {k: pooled([trees[tree][(t, k)] for tree in used]) for k in keys},
+        )
+    return out
+
+
 def plot(
-    root: Path,
     results: dict[tuple[str, str], dict[str, Any]],
     png: Path,
-    extra: Sequence[tuple[str, str]] = (),
+    longer: tuple[int | None, dict[str, tuple[list[int], dict[str, dict[str, Any]]]]] | None = None,
+    steps: int | None = None,
 ) -> None:
-    """Bars per task; ``extra``: more (key, label) series already merged into ``results``."""
+    """Bars per task of the first run tree (``results``) and, beside them, of the longer training
+    (``longer``: its steps and :func:`longer_bars`), one colour per policy kind in both panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = [t for t in TASKS if any(k[0] == t for k in results)]
-    series = [(k, lab) for k, lab in (("fused", "NoReal3D (add), fp32"), ("2d", "2D only, fp32"),
-              ("fused.int8", "NoReal3D (add), int8")) if any((t, k) in results for t in tasks)]  # fmt: skip
-    abl = [a for a in (*ABLATIONS, *ONE_CAMERA) if any((t, a) in results for t in tasks)]
-    series += [(a, VARIANTS[a].label) for a in abl]
-    series += [(k, lab) for k, lab in extra if any((t, k) in results for t in tasks)]
-    fig, ax = plt.subplots(figsize=(max(5.0, 2.2 * len(tasks) + 1.5), 3.6), dpi=120)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    labelled: set[str] = set()
-    drawn: set[int] = set()  # episodes behind each bar drawn
-    for i, t in enumerate(tasks):
-        present = [(j, key, label) for j, (key, label) in enumerate(series) if (t, key) in results]
-        width = 0.8 / max(1, len(present))
-        for n, (j, key, label) in enumerate(present):  # bars of one task side by side, centred on its tick
-            r = results[(t, key)]
-            drawn.add(r["episodes"])
-            lo, hi = wilson(r["successes"], r["episodes"])
-            x = i + (n - (len(present) - 1) / 2) * width
-            rate = r["success_rate"]
-            ax.bar(
-                x,
-                rate,
-                width * 0.95,
-                yerr=[[rate - lo], [hi - rate]],
-                capsize=3,
-                color=colors[j % len(colors)],
-                label=None if label in labelled else label,
-            )
-            labelled.add(label)
-    ax.set_xticks(range(len(tasks)), tasks)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate (eval split)")
-    ns = sorted(drawn)
-    more = f" ({', '.join(map(str, ns[1:]))} episodes where seeds are pooled)" if len(ns) > 1 else ""
-    ax.set_title(f"Closed-loop success, {ns[0]} unseen positions per bar{more} (95% Wilson CI)", fontsize=8)
-    ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    panels = [(steps, {t: ([], {k: results[(t, k)] for k in SERIES if (t, k) in results}) for t in TASKS})]
+    if longer and longer[1]:
+        panels.append(longer)
+    panels = [(steps, {t: x for t, x in bars.items() if x[1]}) for steps, bars in panels]
+    tab20 = plt.get_cmap("tab20").colors
+    colors = [*tab20[0::2], *tab20[1::2]]  # the ten strong colours first, then their light shades
+    fig, axes = plt.subplots(
+        1,
+        len(panels),
+        figsize=(max(5.0, 2.2 * sum(len(b) for _, b in panels) + 1.5), 4.4),
+        dpi=120,
+        layout="constrained",
+        gridspec_kw={"width_ratios": [max(1, len(b)) for _, b in panels]},
+        squeeze=False,
+    )
+    handles: dict[str, Any] = {}
+    for ax, (steps, bars) in zip(axes[0], panels, strict=True):
+        drawn: set[int] = set()  # episodes behind each bar
+        for i, (_, per_key) in enumerate(bars.values()):
+            keys = [k for k in SERIES if k in per_key]
+            width = 0.8 / len(keys)
+            for n, key in enumerate(keys):  # bars of one task side by side, centred on its tick
+                r = per_key[key]
+                drawn.add(r["episodes"])
+                lo, hi = wilson(r["successes"], r["episodes"])
+                rate = r["success_rate"]
+                bar = ax.bar(
+                    i + (n - (len(keys) - 1) / 2) * width,
+                    rate,
+                    width * 0.95,
+                    yerr=[[rate - lo], [hi - rate]],
+                    capsize=2,
+                    color=colors[SERIES.index(key) % len(colors)],
+                )
+                handles.setdefault(series_label(key), bar)
+        ticks = [
+            t if not seeds else f"{t}\nseed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}"
+            for t, (seeds, _) in bars.items()
+        ]
+        ax.set_xticks(range(len(bars)), ticks, fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ns = " or ".join(map(str, sorted(drawn)))
+        if any(seeds for seeds, _ in bars.values()):
+            title = f"{steps or '?'} steps, seeds under each task pooled ({ns} episodes per bar)"
+        else:
+            title = f"{steps or '?'} steps, {ns} unseen layouts per bar, 95% Wilson CI"
+        ax.set_title(title, fontsize=8)
+    axes[0][0].set_ylabel("closed-loop success rate (eval split)")
+    fig.legend(handles.values(), handles.keys(), fontsize=7, loc="outside lower center", ncols=4)
     png.parent.mkdir(parents=True, exist_ok=True)
     tmp = png.with_name(f".{png.stem}.tmp-{os.getpid()}.png")
     fig.savefig(tmp)
@@ -990,30 +1040,15 @@ def report(
             f"(or pass --records); {rel(doc)} left as it is"
         )
     results2 = load_results(longer) if longer is not None else {}
-    # the longer runs' bars pool every training seed trained as long (``<longer>_seed*`` trees)
-    longer_seeded = (
-        [
-            load_results(p)
+    # the longer runs' panel pools the training seeds trained as long (``<longer>_seed*`` trees)
+    bars = None
+    if longer is not None:
+        same = [
+            p
             for p in sorted(longer.parent.glob(f"{longer.name}_seed*"))
-            if tree_steps(p) == tree_steps(longer)  # only trees trained as long
+            if tree_steps(p) == tree_steps(longer)
         ]
-        if longer
-        else []
-    )
-    extra: list[tuple[str, str]] = []
-    merged = dict(results)
-    pooled_any = False
-    for (t, k), r in results2.items():
-        if k in ("fused", "2d"):
-            # a seed counts for a task only with both variants, as in the table's pooled rows
-            runs = [r, *(res[(t, k)] for res in longer_seeded if (t, "fused") in res and (t, "2d") in res)]
-            merged[(t, f"longer:{k}")] = pooled(runs) if len(runs) > 1 else r
-            pooled_any |= len(runs) > 1
-    if longer is not None:  # one series (and label) per variant, whatever each task's seed count
-        for k, name in (("fused", "NoReal3D (add)"), ("2d", "2D only")):  # fused bars first
-            if any((t, f"longer:{k}") in merged for t in TASKS):
-                seeds = ", training seeds pooled" if pooled_any else ""
-                extra.append((f"longer:{k}", f"{name}, {tree_steps(longer) or '?'} steps{seeds}"))
+        bars = (tree_steps(longer), longer_bars({longer: results2, **{p: load_results(p) for p in same}}))
     order = ("record", "train", "export", "export+int8", "eval", "eval.int8", "service", "phases", "ship")
     entries = sorted(
         Log(root).entries,
@@ -1024,7 +1059,7 @@ def report(
         ),
     )
     if results:
-        plot(root, merged, png, extra)
+        plot(results, png, bars, tree_steps(root))
     lines = [
         "# Results: the paper's claim in simulation",
         "",

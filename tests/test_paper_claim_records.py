@@ -204,6 +204,38 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
 
 
+def test_the_longer_chart_pools_each_task_over_the_seeds_every_bar_of_it_has(pc, tmp_path):
+    trees = {}
+    for seed in (0, 1, 2):
+        tree = tmp_path / f"claim_long_seed{seed}"
+        for task in ("stack_cube", "place_in_bin"):
+            cfg = pc.variant_config(task, pc.VARIANTS["fused"], pc.Recipe(steps=30, seed=seed))
+            pc.write_json(tree / "configs" / f"{task}_fused.json", cfg)
+        trees[tree] = {
+            (task, k): res([seed == 0, k == "fused"])
+            for task in ("stack_cube", "place_in_bin")
+            for k in ("fused", "2d")
+        }
+        if seed:  # the ablation ran on stack_cube with seeds 1 and 2 only
+            trees[tree][("stack_cube", "pseudo3d")] = res([True, True])
+    bars = pc.longer_bars(trees)
+    # stack_cube: every bar on seeds 1 and 2 (seed 0 has no pseudo-3D policy), so the same 4 episodes each
+    seeds, per_kind = bars["stack_cube"]
+    assert seeds == [1, 2] and list(per_kind) == ["fused", "2d", "pseudo3d"]
+    assert [per_kind[k]["successes"] for k in per_kind] == [2, 0, 4]
+    assert all(r["episodes"] == 4 for r in per_kind.values())
+    # place_in_bin: fused and 2D-only alone, on all three seeds
+    seeds, per_kind = bars["place_in_bin"]
+    assert seeds == [0, 1, 2] and [(r["successes"], r["episodes"]) for r in per_kind.values()] == [
+        (4, 6),
+        (1, 6),
+    ]
+    assert "touch_cube" not in bars
+    png = tmp_path / "r.png"
+    pc.plot({("touch_cube", "fused"): res([True]), ("touch_cube", "2d"): res([False])}, png, (30, bars), 10)
+    assert png.stat().st_size > 1000
+
+
 def test_the_longer_section_sets_int8_against_fp32_on_the_same_episodes(pc):
     results = {
         ("place_in_bin", "fused"): res([True, True, False, False]),
