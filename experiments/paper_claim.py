@@ -787,6 +787,23 @@ def pair_cells(
     return f"{fmt(f)} | {fmt(b)} | {diff} | {vls} |"
 
 
+def pooled_cells(
+    pairs: Sequence[tuple[int, dict[str, Any], dict[str, Any]]],
+) -> tuple[str, list[tuple[int, int, float]]]:
+    """Table cells of fused vs 2D-only pooled over several training seeds (``pairs``: each seed with its two
+    evaluations): both pooled rates, their difference with its two-proportion z and, where the evaluations
+    have episode rows, the paired split summed over those seeds (named when not all have rows); and the
+    per-seed splits."""
+    f, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+    paired_seeds = [(x[0], m) for x in pairs if (m := exact_mcnemar(x[1], x[2]))]
+    splits = [m for _, m in paired_seeds]
+    m = summed_split(splits)
+    some = f" (seeds {', '.join(str(x[0]) for x in paired_seeds)})" if len(splits) < len(pairs) else ""
+    paired = f"; paired{some} {m[0]} / {m[1]}, p ≈ {m[2]:.2g}" if m else ""
+    diff = f"{f['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(f, b):.1f}{paired})"
+    return f"{fmt(f)} | {fmt(b)} | {diff} |", splits
+
+
 def longer_section(
     root: Path,
     longer: Path,
@@ -817,7 +834,7 @@ def longer_section(
             f"| **mean** ({len(complete)} task{'s' if len(complete) > 1 else ''}) | | **{mf:.2f}** | **{mb:.2f}** | **{mf - mb:+.2f}** | |"
         )
     # the same steps with other training seeds (``<longer>_seed*`` trees), and every seed's episodes pooled
-    pooled_rates: dict[str, tuple[float, float]] = {}
+    pooled_rates: dict[str, tuple[float, float, list[tuple[int, int, float]]]] = {}
     for t in complete:
         pairs = [(train_seed(longer, t), results2[(t, "fused")], results2[(t, "2d")])]
         for tree, res in seeded.items():
@@ -829,18 +846,20 @@ def longer_section(
                 )
                 pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
         if len(pairs) > 1:
-            f, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+            cells, splits = pooled_cells(pairs)
             seeds = ", ".join(str(x[0]) for x in pairs)
-            lines.append(
-                f"| {t}, **pooled** (seeds {seeds}) | | {fmt(f)} | {fmt(b)} |"
-                f" {f['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(f, b):.1f}) | |"
-            )
-            pooled_rates[t] = (f["success_rate"], b["success_rate"])
+            lines.append(f"| {t}, **pooled** (seeds {seeds}) | | {cells} |")
+            rates = [pooled([x[i] for x in pairs])["success_rate"] for i in (1, 2)]
+            pooled_rates[t] = (rates[0], rates[1], splits)
     if len(pooled_rates) > 1 and len(pooled_rates) == len(complete):
         mf = float(np.mean([v[0] for v in pooled_rates.values()]))
         mb = float(np.mean([v[1] for v in pooled_rates.values()]))
+        splits = [m for v in pooled_rates.values() for m in v[2]]
+        m = summed_split(splits)
+        paired = f" (paired {m[0]} / {m[1]}, p ≈ {m[2]:.2g})" if m else ""
         lines.append(
-            f"| **mean** ({len(complete)} tasks, pooled seeds) | | **{mf:.3f}** | **{mb:.3f}** | **{mf - mb:+.3f}** | |"
+            f"| **mean** ({len(complete)} tasks, pooled seeds) | | **{mf:.3f}** | **{mb:.3f}** |"
+            f" **{mf - mb:+.3f}**{paired} | |"
         )
     lines += int8_lines(results2, tasks)
     lines += variant_lines({longer: results2, **seeded})
@@ -860,7 +879,7 @@ def train_seed(tree: Path, task: str) -> int:
 def exact_mcnemar(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int, float] | None:
     """Paired comparison of two policies on the same episodes (from their rows): the successes only ``a`` had,
     only ``b`` had, and the two-sided exact McNemar p of that split; None without common episode rows."""
-    wa, wb = ({r["seed"]: bool(r["success"]) for r in x.get("rows", [])} for x in (a, b))
+    wa, wb = ({r["seed"]: bool(r["success"]) for r in x.get("rows") or []} for x in (a, b))
     common = wa.keys() & wb.keys()
     if not common:
         return None
@@ -881,8 +900,7 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
                 if (t, v) in res and (t, "2d") in res
             ]
             for tree, a, b in pairs:
-                m = exact_mcnemar(a, b)
-                paired = f"{m[0]} / {m[1]} (p ≈ {m[2]:.2g})" if m else "–"
+                paired = split_cell(exact_mcnemar(a, b)) or "–"
                 fused = trees[tree].get((t, "fused"))
                 vls = " / ".join(
                     f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in (v, "2d"))
@@ -901,7 +919,7 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
                 rows.append(
                     f"| {t} | **pooled** ({seeds}) | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
                     f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) |"
-                    f" {summed_split(splits)} | | |"
+                    f" {split_cell(summed_split(splits))} | | |"
                 )
     if not rows:
         return []
@@ -925,18 +943,23 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
             splits = [m for x in per_task.values() for m in x[2]]
             out.append(
                 f"| **mean** ({len(per_task)} tasks) | | {VARIANTS[v].label} | **{ma:.3f}** | **{mb:.3f}** |"
-                f" **{ma - mb:+.3f}** | {summed_split(splits)} | | |"
+                f" **{ma - mb:+.3f}** | {split_cell(summed_split(splits))} | | |"
             )
     return out
 
 
-def summed_split(splits: Sequence[tuple[int, int, float]]) -> str:
+def summed_split(splits: Sequence[tuple[int, int, float]]) -> tuple[int, int, float] | None:
     """Paired splits of several evaluations (different seeds or tasks) summed into one, with the exact McNemar p
-    of the sum (under the null each discordant layout is a fair coin whatever its stratum); "" without any."""
+    of the sum (under the null each discordant layout is a fair coin whatever its stratum); None without any."""
     if not splits:
-        return ""
+        return None
     n10, n01 = sum(m[0] for m in splits), sum(m[1] for m in splits)
-    return f"{n10} / {n01} (p ≈ {mcnemar_p(n10, n01):.2g})"
+    return n10, n01, mcnemar_p(n10, n01)
+
+
+def split_cell(m: tuple[int, int, float] | None) -> str:
+    """A paired split as a table cell: the layouts only the first policy solved / only the second, and p."""
+    return f"{m[0]} / {m[1]} (p ≈ {m[2]:.2g})" if m else ""
 
 
 def int8_lines(results: dict[tuple[str, str], dict[str, Any]], tasks: Sequence[str]) -> list[str]:
@@ -996,14 +1019,9 @@ def seeds_section(root: Path, trees: Sequence[Path]) -> list[str]:
                 seed = json.loads((tree / "configs" / f"{t}_fused.json").read_text())["train"]["seed"]
                 rows.append(f"| {t} | {seed} | {pair_cells(res, tree, t, ('fused', '2d'))}")
                 pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
-        if len(pairs) > 1:  # every seed's episodes pooled, and the test of the pooled difference
-            f, b = pooled([p[1] for p in pairs]), pooled([p[2] for p in pairs])
-            z = two_proportion_z(f, b)
+        if len(pairs) > 1:  # every seed's episodes pooled, and the tests of the pooled difference
             seeds = ", ".join(str(p[0]) for p in pairs)
-            rows.append(
-                f"| {t} | **pooled** ({seeds}) | {fmt(f)} | {fmt(b)} |"
-                f" {f['success_rate'] - b['success_rate']:+.2f} (z ≈ {z:.1f}) | |"
-            )
+            rows.append(f"| {t} | **pooled** ({seeds}) | {pooled_cells(pairs)[0]} |")
     if not rows:
         return []
     return [

@@ -204,6 +204,18 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
 
 
+def test_pooled_seeds_sum_their_paired_splits_and_name_the_seeds_that_have_episode_rows(pc):
+    seed0 = (0, res([True, True, True, False]), res([True, False, False, False]))  # 2 only fused, 0 only 2D
+    seed1 = (1, res([False, True, False, False]), res([True, False, True, False]))  # 1 / 2
+    cells, splits = pc.pooled_cells([seed0, seed1])
+    assert splits == [(2, 0, 0.5), (1, 2, 1.0)]
+    # 4/8 vs 3/8 pooled, and the summed split 3 / 2: exact p = 2 (1 + 5 + 10) / 2^5 = 1
+    assert cells.endswith("| +0.12 (z ≈ 0.5; paired 3 / 2, p ≈ 1) |")
+    no_rows = (2, *({k: v for k, v in r.items() if k != "rows"} | {"rows": None} for r in seed1[1:]))
+    cells, splits = pc.pooled_cells([seed0, no_rows])
+    assert splits == [(2, 0, 0.5)] and "; paired (seeds 0) 2 / 0, p ≈ 0.5) |" in cells
+
+
 def test_the_longer_chart_pools_each_task_over_the_seeds_every_bar_of_it_has(pc, tmp_path):
     trees = {}
     for seed in (0, 1, 2):
