@@ -658,13 +658,8 @@ def fmt(res: dict[str, Any] | None) -> str:
     return f"**{res['success_rate']:.2f}** ({res['successes']}/{res['episodes']}; {lo:.2f}–{hi:.2f})"
 
 
-SERIES = (
-    "fused",
-    "2d",
-    "fused.int8",
-    *ABLATIONS,
-    *ONE_CAMERA,
-)  # bar order; each keeps one colour in both panels
+# the chart's bar order; each kind keeps its colour in both panels
+SERIES = ("fused", "2d", "fused.int8", *ABLATIONS, *ONE_CAMERA)
 SERIES_LABELS = {"fused": "NoReal3D (add)", "2d": "2D only", "fused.int8": "NoReal3D (add), int8"}
 
 
@@ -711,7 +706,7 @@ def plot(
     panels = [(steps, {t: ([], {k: results[(t, k)] for k in SERIES if (t, k) in results}) for t in TASKS})]
     if longer and longer[1]:
         panels.append(longer)
-    panels = [(steps, {t: x for t, x in bars.items() if x[1]}) for steps, bars in panels]
+    panels = [(n, {t: x for t, x in bars.items() if x[1]}) for n, bars in panels]
     tab20 = plt.get_cmap("tab20").colors
     colors = [*tab20[0::2], *tab20[1::2]]  # the ten strong colours first, then their light shades
     fig, axes = plt.subplots(
@@ -724,7 +719,7 @@ def plot(
         squeeze=False,
     )
     handles: dict[str, Any] = {}
-    for ax, (steps, bars) in zip(axes[0], panels, strict=True):
+    for ax, (n_steps, bars) in zip(axes[0], panels, strict=True):
         drawn: set[int] = set()  # episodes behind each bar
         for i, (_, per_key) in enumerate(bars.values()):
             keys = [k for k in SERIES if k in per_key]
@@ -751,9 +746,9 @@ def plot(
         ax.set_ylim(0, 1.05)
         ns = " or ".join(map(str, sorted(drawn)))
         if any(seeds for seeds, _ in bars.values()):
-            title = f"{steps or '?'} steps, seeds under each task pooled ({ns} episodes per bar)"
+            title = f"{n_steps or '?'} steps, seeds under each task pooled ({ns} episodes per bar)"
         else:
-            title = f"{steps or '?'} steps, {ns} unseen layouts per bar, 95% Wilson CI"
+            title = f"{n_steps or '?'} steps, {ns} unseen layouts per bar, 95% Wilson CI"
         ax.set_title(title, fontsize=8)
     axes[0][0].set_ylabel("closed-loop success rate (eval split)")
     fig.legend(handles.values(), handles.keys(), fontsize=7, loc="outside lower center", ncols=4)
