@@ -25,6 +25,7 @@ from fastapi.security.utils import get_authorization_scheme_param
 from pydantic import BaseModel, Field
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect
 
 from nr3d_serve.errors import InputError, ProtocolError
 from nr3d_serve.protocol import (
@@ -53,7 +54,7 @@ BINARY_TYPES = ("application/octet-stream", "application/x-nr3d")
 class ErrorBody(BaseModel):
     detail: str = Field(description="what was wrong and what was expected")
     code: str = Field(
-        description="bad_request, too_large, unsupported_media_type, unauthorized, unavailable, stale"
+        description="bad_request, too_large, unsupported_media_type, unauthorized, unavailable, stale, disconnected"
     )
 
 
@@ -268,8 +269,11 @@ async def act(request: Request) -> Any:
     # refusals are counted by outcome where every ApiError ends up (app.py), dependencies' ones included
     try:
         if ctype_s == "multipart/form-data":
-            parts = parse_multipart(body, params.get(b"boundary"))
-            chunk, robot_id = await run_in_threadpool(_act_multipart, service, parts)
+            # parsed on the thread pool: a body of many parts takes the event loop's time from every request
+            max_parts = len(service.policy.spec.cameras) + len(RESERVED_PARTS)
+            chunk, robot_id = await run_in_threadpool(
+                _act_multipart_body, service, body, params.get(b"boundary"), max_parts
+            )
         else:
             chunk, robot_id = await run_in_threadpool(_act_frame, service, body)
     except ProtocolError as e:
@@ -302,23 +306,33 @@ async def read_limited(request: Request, limit: int) -> bytes:
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise ApiError(413, "too_large", f"body of {declared} bytes exceeds the limit of {limit} bytes")
     buf, n = [], 0
-    async for chunk in request.stream():
-        n += len(chunk)
-        if n > limit:
-            raise ApiError(413, "too_large", f"body exceeds the limit of {limit} bytes")
-        buf.append(chunk)
+    try:
+        async for chunk in request.stream():
+            n += len(chunk)
+            if n > limit:
+                raise ApiError(413, "too_large", f"body exceeds the limit of {limit} bytes")
+            buf.append(chunk)
+    except ClientDisconnect as e:  # the client's link dropped: nobody to answer, and no service bug
+        raise ApiError(400, "disconnected", f"the client disconnected after {n} bytes of the body") from e
     return b"".join(buf)
 
 
-def parse_multipart(body: bytes, boundary: bytes | None) -> dict[str, bytes]:
-    """multipart/form-data -> {part name: raw bytes}; 400 on a malformed or truncated body."""
+def parse_multipart(body: bytes, boundary: bytes | None, max_parts: int | None = None) -> dict[str, bytes]:
+    """multipart/form-data -> {part name: raw bytes}; 400 on a malformed or truncated body, or one of more than
+    ``max_parts`` parts (refused at the first part past it, before the rest is parsed)."""
     if not boundary:
         raise ProtocolError("multipart/form-data without a boundary parameter")
     parts: dict[str, bytes] = {}
     cur: dict[str, Any] = {}
     done = []
+    begun = [0]
 
     def on_part_begin() -> None:
+        begun[0] += 1
+        if max_parts is not None and begun[0] > max_parts:
+            raise ProtocolError(
+                f"multipart body has more than {max_parts} parts (one per camera plus 'state', 'intrinsics', 'seq')"
+            )
         cur.clear()
         cur.update(headers={}, field=b"", value=b"", data=[])
 
@@ -379,6 +393,12 @@ def _numbers(v: Any, what: str) -> np.ndarray:
         raise
     except ValueError as e:  # ragged nested lists
         raise InputError(f"{what} must be a rectangular array of numbers: {e}") from e
+
+
+def _act_multipart_body(
+    service: Service, body: bytes, boundary: bytes | None, max_parts: int
+) -> tuple[ActionChunk, str]:
+    return _act_multipart(service, parse_multipart(body, boundary, max_parts))
 
 
 def _act_multipart(service: Service, parts: dict[str, bytes]) -> tuple[ActionChunk, str]:

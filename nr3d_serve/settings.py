@@ -156,6 +156,14 @@ class Settings(BaseSettings):
                 raise ValueError(f"robot id {r!r} may only use letters, digits, '_', '-', '.'")
         return v
 
+    @field_validator("model", "zenoh_config", mode="before")
+    @classmethod
+    def _path_not_empty(cls, v: Any) -> Any:
+        # an empty value (compose's ${MODEL} with MODEL unset) would otherwise be the path '.'
+        if isinstance(v, str) and not v.strip():
+            raise ValueError("is set but empty: give a file, or unset the variable (its default applies)")
+        return v
+
     @field_validator("api_token")
     @classmethod
     def _token(cls, v: SecretStr | None) -> SecretStr | None:

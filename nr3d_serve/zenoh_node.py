@@ -27,7 +27,7 @@ from nr3d_serve.errors import InputError, Nr3dError, ProtocolError
 from nr3d_serve.metrics import Metrics
 from nr3d_serve.protocol import ErrorMessage, age_ms, decode_frame, encode_actions, encode_error
 from nr3d_serve.runtime import OnnxPolicy
-from nr3d_serve.settings import Settings
+from nr3d_serve.settings import ROBOT_ID_RE, Settings
 from nr3d_serve.zenoh_config import config_from_settings, open_session
 
 log = logging.getLogger("nr3d.zenoh")
@@ -50,6 +50,13 @@ def robot_of(key: str) -> str:
     """``nr3d/<robot>/act`` -> ``<robot>``."""
     parts = key.split("/")
     return parts[1] if len(parts) >= 3 else ""
+
+
+def usable_robot(robot: str) -> bool:
+    """A robot id of letters, digits, ``_ - .``: a put or query on ``nr3d/*/frame`` reaches the ``nr3d/*/...``
+    subscriber and queryable with the wildcard as its key, and an answer on ``nr3d/*/actions`` would reach
+    every robot."""
+    return ROBOT_ID_RE.fullmatch(robot) is not None
 
 
 class ZenohNode:
@@ -105,6 +112,10 @@ class ZenohNode:
             if len(payload) > self.settings.max_body_bytes:
                 raise ProtocolError(
                     f"message of {len(payload)} bytes exceeds the limit of {self.settings.max_body_bytes}"
+                )
+            if not usable_robot(robot):
+                raise ProtocolError(
+                    f"key robot id {robot!r} is not one robot (letters, digits, '_', '-', '.'; no wildcards)"
                 )
             frame = decode_frame(payload)
             seq = frame.seq
@@ -166,6 +177,11 @@ class ZenohNode:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         self.metrics.zenoh_messages.labels("frame").inc()
         robot = robot_of(str(sample.key_expr))
+        if not usable_robot(robot):  # nowhere to answer but to every robot: dropped, counted
+            self._error(
+                robot, "bad_request", f"frame on {str(sample.key_expr)!r}: not one robot's key", None, "frame"
+            )
+            return
         payload = sample.payload.to_bytes()
         with self._lock:
             if robot in self._busy:

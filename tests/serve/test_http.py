@@ -303,6 +303,38 @@ def test_bad_input_corpus_is_refused_clearly_and_the_service_keeps_serving(
     assert metric_value(text, "nr3d_stale_frames_dropped_total") >= 1
 
 
+def test_a_client_that_disconnects_mid_body_is_not_an_internal_error(
+    client: httpx.Client, server: Server
+) -> None:
+    """A robot whose link drops while it uploads a frame is not a service bug: no 500-path, no traceback."""
+    import socket
+
+    before = metric_value(server.metrics(), "nr3d_requests_total", transport="http", outcome="internal")
+    with socket.create_connection(("127.0.0.1", server.port)) as s:
+        s.sendall(
+            b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+            b"Content-Length: 100000\r\n\r\n" + b"NR3D" * 10
+        )
+        time.sleep(0.3)
+    time.sleep(0.5)
+    after = metric_value(server.metrics(), "nr3d_requests_total", transport="http", outcome="internal")
+    assert after == before
+    assert "ClientDisconnect" not in server.log()
+    assert client.post("/v1/act", **form(3)).status_code == 200
+
+
+def test_a_multipart_body_of_many_parts_is_refused_before_it_is_all_parsed(client: httpx.Client) -> None:
+    """A body within the size limit made of thousands of tiny parts: parsing it in Python takes seconds (on the
+    event loop, every other request waits), so it is refused at the first part past what the policy reads."""
+    body = b"".join(
+        b'--b\r\nContent-Disposition: form-data; name="x%d"\r\n\r\nv\r\n' % i for i in range(3000)
+    )
+    r = client.post(
+        "/v1/act", content=body + b"--b--\r\n", headers={"Content-Type": "multipart/form-data; boundary=b"}
+    )
+    assert r.status_code == 400 and "parts" in r.json()["detail"], r.text
+
+
 def test_access_log_keeps_refusals_and_other_routes_but_not_answered_act_requests(
     client: httpx.Client, server: Server
 ) -> None:

@@ -483,6 +483,13 @@ def test_settings_are_validated_with_the_variable_named(
         assert "<hidden>" in str(e.value)
     monkeypatch.setenv("NR3D_API_TOKEN", "s3cret")
     assert load_settings().token() == "s3cret"
+    # an empty path is not the file '.': it says what to do (unset it for the bundled default)
+    for var in ("NR3D_MODEL", "NR3D_ZENOH_CONFIG"):
+        monkeypatch.setenv(var, "")
+        with pytest.raises(ConfigError, match=rf"{var}: .*set but empty") as e:
+            load_settings()
+        assert "'.'" not in str(e.value)
+        monkeypatch.delenv(var)
     monkeypatch.delenv("NR3D_API_TOKEN")
     monkeypatch.delenv("NR3D_MODEL", raising=False)
     if DEFAULT_MODEL.is_file():

@@ -188,6 +188,29 @@ def test_stale_and_malformed_messages_get_error_replies(session: zenoh.Session, 
     sub.undeclare()
 
 
+def test_frames_on_a_wildcard_key_are_not_answered_to_every_robot(
+    session: zenoh.Session, server: Server
+) -> None:
+    """A put on ``nr3d/*/frame`` reaches the ``nr3d/*/frame`` subscriber with the wildcard as its key: its answer
+    must not go out on ``nr3d/*/actions``, which every robot's actions subscriber receives (StreamPolicy takes a
+    chunk by seq alone, so another robot would execute actions computed from this observation)."""
+    got: list[bytes] = []
+    sub = session.declare_subscriber("nr3d/armw/actions", lambda s: got.append(s.payload.to_bytes()))
+    answered_once(session, "armw", got)
+    got.clear()
+    for key in ("nr3d/*/frame", "nr3d/**/frame", "nr3d/a$*/frame"):
+        session.put(key, frame(5, 77))
+    time.sleep(1.5)
+    assert got == [], [(message_kind(m)) for m in got]
+    # a query on a wildcard key is answered to its querier only, with a refusal naming the key
+    reply = session.get(
+        "nr3d/*/act", payload=frame(5, 78), consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0
+    ).recv()
+    e = decode_error(reply.ok.payload.to_bytes())
+    assert e.code == "bad_request" and "robot id" in e.message, e
+    sub.undeclare()
+
+
 def test_no_service_is_a_transport_error_not_a_hang() -> None:
     lonely = open_session(build_zenoh_config("peer"))
     try:
