@@ -263,6 +263,15 @@ class BridgeConfig:
             raise ConfigError(f"bridge: bitrate={self.bitrate!r} must be a positive integer (bit/s)")
         if not self.interface or not isinstance(self.interface, str):
             raise ConfigError(f"bridge: interface={self.interface!r} must name a python-can interface")
+        if not isinstance(self.bus_kwargs, Mapping) or not all(isinstance(k, str) for k in self.bus_kwargs):
+            raise ConfigError(
+                f"bridge: bus_kwargs={self.bus_kwargs!r} must be a table of python-can Bus options"
+            )
+        clash = sorted(set(self.bus_kwargs) & {"interface", "channel", "bitrate", "ignore_config"})
+        if clash:
+            raise ConfigError(
+                f"bridge: bus_kwargs sets {clash}, which the config gives at its top level; set them there"
+            )
 
     @property
     def names(self) -> tuple[str, ...]:

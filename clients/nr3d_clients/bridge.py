@@ -279,6 +279,8 @@ class Bridge:
             now = self.clock() if now_s is None else float(now_s)
             if self._mode == "idle":
                 raise MotorError("bridge not started: call start() first")
+            if self._mode == "closed":  # a ticker still running after close(): the motors stay released
+                raise MotorError("bridge closed: its motors were released and get no further command")
             if self._estop_requested.is_set() and self._mode not in LATCHED:
                 self._estop_locked()
             if self._mode in (*LATCHED, "disabled") and not self._rearm_if_fed(now):
@@ -290,7 +292,9 @@ class Bridge:
             if self._mode == "disabled":  # the watchdog just released the motors
                 return self.state
             p_now, v_now = self._measured_or_nan()
-            bc = bound_torque(p_des, v_des, p_now, v_now, self._kp, self._kd, self._max_torque)
+            bc = bound_torque(
+                p_des, v_des, p_now, v_now, self._kp, self._kd, self._max_torque, self._lo, self._hi
+            )
             if bc.bound.any():
                 self.limit_events["torque"] += 1
                 if self._mode == "tracking":  # the command never walks away from a blocked or lagging arm

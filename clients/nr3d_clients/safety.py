@@ -8,7 +8,8 @@ these once per tick; keeping them pure makes the rules easy to read and to reaso
 - limiter: clamp the target into the joint range, then move the command toward it by at most
   ``min(max_step, max_velocity * dt)`` per joint, with the matching velocity feed-forward ``step / dt``;
 - torque bound: move the command so the torque the motor will apply at the measured position and speed,
-  ``kp (p_des - p) + kd (v_des - v)``, never exceeds ``max_torque``, however far a blocked arm lags.
+  ``kp (p_des - p) + kd (v_des - v)``, never exceeds ``max_torque``, however far a blocked arm lags; a fast
+  joint braking toward an end of its range is the exception: its command stops at the end, braking harder.
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ def bound_torque(
     kp: np.ndarray,
     kd: np.ndarray,
     max_torque: np.ndarray,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
 ) -> BoundedCommand:
     """Move ``p_des`` so that the torque the motor will apply, ``kp (p_des - p) + kd (v_des - v)`` at the
     measured ``p`` and ``v``, stays within ``±max_torque`` (all (n_joints,)).
@@ -94,10 +97,22 @@ def bound_torque(
     A joint within the bound keeps its command; one beyond it gets exactly ``±max_torque``, in the direction it
     was pushed, with its velocity feed-forward kept (a moving joint is driven as hard as a saturated motor
     would drive it, no harder). Joints never measured (NaN) keep their command.
+
+    With the joint range ``[lower, upper]``, the bound never carries a command past it ahead of a moving joint.
+    A fast joint braking toward an end of its range has a damping term that alone asks for more than
+    ``max_torque``: meeting the bound then moves ``p_des`` ahead of the joint, in the direction it moves, and
+    can put it beyond that end, where the motor pushes the joint once it has slowed. There the command stops
+    at the range's end instead (if it was inside the range): the motor brakes harder than ``max_torque``,
+    against the joint's motion, and never harder than the unbounded command did. A joint that is slow, still,
+    or pushed back toward its range keeps the plain bound.
     """
     known = np.isfinite(measured_p) & np.isfinite(measured_v)
     damping = kd * (v_des - np.where(known, measured_v, 0.0))
     tau = kp * (p_des - np.where(known, measured_p, 0.0)) + damping
     over = known & (np.abs(tau) > max_torque)
     limited = measured_p + (np.sign(tau) * max_torque - damping) / kp
+    if lower is not None and upper is not None:
+        with np.errstate(invalid="ignore"):  # NaN measurements compare False: those joints are not `over`
+            ahead = ((limited - measured_p) * measured_v > 0) & (p_des >= lower) & (p_des <= upper)
+        limited = np.where(ahead, np.clip(limited, lower, upper), limited)
     return BoundedCommand(p_des=np.where(over, limited, p_des), bound=over)

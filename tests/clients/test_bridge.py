@@ -627,6 +627,85 @@ def test_a_blocked_arm_is_never_pushed_harder_than_max_torque():
         arm.close()
 
 
+def _mit_commands(arm: Arm, can_id: int) -> list[mit.MitCommand]:
+    return [
+        mit.unpack_command(m.data, LIM)
+        for m in arm.sniffed()
+        if m.arbitration_id == can_id and len(m.data) == 8 and mit.special_kind(m.data) is None
+    ]
+
+
+def test_a_joint_braking_at_its_range_end_is_never_commanded_past_it():
+    """An elbow knocked toward its upper limit at 8 rad/s (below trip_velocity): its damping alone asks for
+    more than max_torque, and meeting the bound would put p_des 0.12 rad past the range, where the motor pushes
+    the joint once it slows. The command stops at the range end instead, braking against the motion."""
+    q0 = Q0.copy()
+    q0[2] = 1.44
+    arm = Arm(q0=q0)
+    try:
+        arm.bridge.start()
+        arm.cycle(2)
+        upper = arm.cfg.safety.joint_limits.upper[2]
+        target = q0.copy()
+        target[2] = upper
+        arm.bridge.set_target(target)
+        arm.cycle(3)
+        arm.sniffed()
+        arm.qd[2] = 8.0
+        arm.bank.update_measurement(arm.q, arm.qd, arm.bank.torques(arm.q, arm.qd))
+        for _ in range(2):  # the first tick reads the fast reply, the second commands from it
+            arm.t += 0.033
+            arm.bridge.set_target(target)
+            st = arm.bridge.tick()
+        sent = _mit_commands(arm, 3)[-1]
+        assert sent.p <= upper + 1e-3, f"elbow commanded to {sent.p:.3f} rad, its range ends at {upper}"
+        assert st.commanded[2] <= upper + 1e-9
+        assert sent.kp * (sent.p - arm.q[2]) + sent.kd * (sent.v - 8.0) < 0  # it brakes
+    finally:
+        arm.close()
+
+
+def test_the_torque_bound_brakes_a_fast_joint_at_its_range_end_and_no_harder_than_unbounded():
+    from nr3d_clients.safety import bound_torque
+
+    kp, kd, max_t = np.full(4, 8.0), np.full(4, 0.2), np.full(4, 0.5)
+    lo, hi = np.full(4, -1.0), np.full(4, 1.0)
+    # fast toward the end, inside; fast outward, just past it; pushed out slowly (a hand); fast, mid-range
+    p = np.array([0.99, 1.02, 1.3, 0.0])
+    v = np.array([8.0, 8.0, 0.1, 8.0])
+    p_des, v_des = np.array([1.0, 1.0, 1.0, 0.1]), np.zeros(4)
+    plain = bound_torque(p_des, v_des, p, v, kp, kd, max_t)
+    kept = bound_torque(p_des, v_des, p, v, kp, kd, max_t, lo, hi)
+    tau = lambda c: kp * (c - p) + kd * (v_des - v)  # noqa: E731
+    assert plain.bound.all() and kept.bound.all()
+    assert np.all(plain.p_des[:2] > hi[:2]) and np.all(kept.p_des[:2] == hi[:2])  # plain: past the end
+    assert np.all(-max_t[:2] > tau(kept.p_des)[:2]) and np.all(tau(kept.p_des)[:2] >= tau(p_des)[:2])
+    # the slow joint outside its range is not pulled back harder than max_torque; mid-range is untouched
+    np.testing.assert_allclose(kept.p_des[2:], plain.p_des[2:])
+    np.testing.assert_allclose(np.abs(tau(kept.p_des)[2:]), max_t[2:])
+
+
+def test_a_closed_bridge_refuses_to_tick_and_sends_no_gains():
+    """A ticker still running after close(): a disabled Damiao motor keeps the last command it heard and runs
+    it on its next enable, so a closed bridge sends nothing with gains and stays 'closed'."""
+    arm = Arm()
+    try:
+        arm.bridge.start()
+        arm.bridge.set_target(Q0 + 0.05)
+        arm.cycle(3)
+        arm.bridge.close()
+        arm.sniffed()
+        arm.bridge.set_target(Q0 + 0.1)
+        with pytest.raises(MotorError, match="closed"):
+            arm.bridge.tick()
+        assert all(c.kp == 0 and c.kd == 0 for i in range(1, 7) for c in _mit_commands(arm, i))
+        assert arm.bridge.mode == "closed"
+    finally:
+        arm.bank.stop()
+        for b in arm.buses:
+            b.shutdown()
+
+
 def test_motor_ids_that_would_hear_each_other_are_refused():
     from nr3d_clients.arm_config import bridge_config_from_dict
 
@@ -717,6 +796,13 @@ def test_config_file_round_trip_and_bad_values_in_files(tmp_path):
     toml.write_text('[[motors]]\nname = "gizmo"\ncan_id = 9\nmaster_id = 0x19\n')
     with pytest.raises(ConfigError, match=r"'gizmo'.*missing"):
         load_bridge_config(toml)
+    for bad, why in (
+        ('bus_kwargs = "fd"', "must be a table"),
+        ("bus_kwargs = { channel = 2 }", r"\['channel'\]"),
+    ):
+        toml.write_text(bad + "\n")
+        with pytest.raises(ConfigError, match=why):
+            load_bridge_config(toml)
 
 
 def _free_port() -> int:
