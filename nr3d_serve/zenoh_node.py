@@ -68,6 +68,7 @@ class ZenohNode:
         self._decls: list[Any] = []
         self._pool = ThreadPoolExecutor(settings.zenoh_workers, thread_name_prefix="nr3d-zenoh")
         self._lock = threading.Lock()
+        self._closing = threading.Event()  # set by close(): queued queries are answered 'unavailable'
         self._busy: set[str] = set()  # robots with a frame in flight
         self._pending: dict[str, bytes] = {}  # robot -> newest frame waiting (newest wins)
         # robot -> its actions publisher, least recently used first; with NR3D_ROBOTS=* any key a peer
@@ -90,6 +91,7 @@ class ZenohNode:
         log.info("zenoh up: robots %s, instance %s", self.settings.robots, self.settings.instance)
 
     def close(self) -> None:
+        self._closing.set()
         with self._lock:
             pubs = list(self._publishers.values())
             self._publishers.clear()
@@ -99,7 +101,9 @@ class ZenohNode:
             except Exception as e:  # already gone with a closed session: nothing left to release
                 log.debug("undeclare failed: %s", e)
         self._decls.clear()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        # not cancel_futures: a cancelled query would end its querier's get() with no reply at all; the ones
+        # still queued are answered 'unavailable' at once (_answer), frames still queued are dropped
+        self._pool.shutdown(wait=True)
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -159,7 +163,10 @@ class ZenohNode:
             query.reply(query.key_expr, encode_error(ErrorMessage("unavailable", "service is shutting down")))
 
     def _answer(self, query: zenoh.Query, key: str, payload: bytes) -> None:
-        out = self.process(robot_of(key), payload, "act")
+        if self._closing.is_set():  # queued when close() began: a reply that says so, without the inference
+            out = self._error(robot_of(key), "unavailable", "service is shutting down", None, "act")
+        else:
+            out = self.process(robot_of(key), payload, "act")
         try:
             query.reply(key, out, **REPLY_QOS)
         except Exception as e:  # the querier gave up (timeout): nothing to answer any more
@@ -194,7 +201,7 @@ class ZenohNode:
             self._pool.submit(self._frame_worker, robot, payload)
 
     def _frame_worker(self, robot: str, payload: bytes | None) -> None:
-        while payload is not None:
+        while payload is not None and not self._closing.is_set():
             out = self.process(robot, payload, "frame")
             try:
                 self._publisher(robot).put(out)

@@ -247,3 +247,62 @@ def test_actions_publishers_are_bounded_with_any_robot_id(
         node.close()
         pol.close()
     assert not node._publishers
+
+
+def test_queries_queued_when_the_service_stops_are_answered_unavailable(
+    models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Stopping the service with queries still queued behind its workers: each querier gets a reply that says
+    the service is going away (and can retry elsewhere), none is left with no reply at all."""
+    from nr3d_serve import zenoh_node
+    from nr3d_serve.metrics import Metrics
+    from nr3d_serve.process import free_port
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.settings import load_settings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = load_settings(
+        model=str(models["act"]),
+        zenoh_listen=endpoint,
+        zenoh_workers=1,
+        instance="drain",
+        max_frame_age_ms=10000,
+    )
+    pol = OnnxPolicy(models["act"], threads=1)
+    node = zenoh_node.ZenohNode(pol, settings, Metrics())
+    real = node.process
+    monkeypatch.setattr(node, "process", lambda *a: (time.sleep(0.5), real(*a))[1])  # a slow model
+    node.start()
+    client = open_session(build_zenoh_config("peer", connect=[endpoint]))
+    try:
+        deadline = time.monotonic() + 10  # the route is up once the service's liveliness token is visible
+        while (
+            not list(client.liveliness().get("nr3d/service/drain", timeout=1.0))
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.1)
+
+        def ask(i: int) -> list[bytes]:
+            replies = client.get("nr3d/r1/act", payload=frame(5, i), timeout=10.0)
+            return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+        with ThreadPoolExecutor(6) as ex:
+            futs = [ex.submit(ask, i) for i in range(6)]
+
+            def arrived() -> float:
+                return metric_value(
+                    node.metrics.render()[0].decode(), "nr3d_zenoh_messages_total", kind="act"
+                )
+
+            while arrived() < 6 and time.monotonic() < deadline:  # all six queued behind the one worker
+                time.sleep(0.02)
+            node.close()
+            answers = [f.result(timeout=15) for f in futs]
+    finally:
+        client.close()
+        pol.close()
+    assert all(len(a) == 1 for a in answers), [len(a) for a in answers]
+    kinds = [message_kind(a[0]) for a in answers]
+    assert kinds.count("actions") >= 1, [decode_error(a[0]) for a in answers]
+    errors = [decode_error(a[0]) for a in answers if message_kind(a[0]) == "error"]
+    assert len(errors) >= 3 and all(e.code == "unavailable" for e in errors), errors
