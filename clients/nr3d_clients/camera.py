@@ -119,13 +119,12 @@ class CaptureSource(FrameSource):
                 )
         self.name, self.kind, self.target = name, kind, target
         self.timeout_s, self.loop, self.stream_timeout_s = timeout_s, loop, stream_timeout_s
+        self.size = size
         self._cap = _open_capture(target, kind, stream_timeout_s)
         if not self._cap.isOpened():
             raise TransportError(f"camera {name!r}: cannot open {kind} {target!r} with OpenCV")
         try:
-            if size is not None:
-                self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
-                self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
+            self._ask_size()
             fps = self._cap.get(cv2.CAP_PROP_FPS)
             self._period_s = 1.0 / fps if kind == "video" and 0 < fps < 1000 else 0.0
             ok, bgr = self._cap.read()
@@ -144,6 +143,12 @@ class CaptureSource(FrameSource):
         self._closed = False
         self._thread = threading.Thread(target=self._grab, name=f"nr3d-camera-{name}", daemon=True)
         self._thread.start()
+
+    def _ask_size(self) -> None:
+        """Ask the capture for ``size`` (at every open: a reopened device starts at the driver's default)."""
+        if self.size is not None:
+            self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
+            self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -184,6 +189,9 @@ class CaptureSource(FrameSource):
                 if ended is not None:
                     return ended
                 continue
+            if bgr.shape[:2] != self._frame[0].shape[:2]:  # the intrinsics are for the first frame's size
+                h, w = self._frame[0].shape[:2]
+                return f"it now delivers {bgr.shape[1]}x{bgr.shape[0]} frames where it delivered {w}x{h}"
             if self._period_s:  # play files at their own rate, like a camera would deliver them
                 time.sleep(max(0.0, next_t - time.monotonic()))
                 next_t = max(next_t + self._period_s, time.monotonic() - self._period_s)
@@ -209,6 +217,8 @@ class CaptureSource(FrameSource):
                 return "closed"
             tries += 1
             self._cap = _open_capture(self.target, self.kind, self.stream_timeout_s)
+            if self._cap.isOpened():
+                self._ask_size()
             ok, bgr = self._cap.read() if self._cap.isOpened() else (False, None)
             if ok and bgr is not None:
                 if bgr.shape[:2] != (h, w):
@@ -320,7 +330,7 @@ SOURCES: dict[str, Callable[..., FrameSource]] = {
 
 def source_kind(target: str) -> str:
     """Which registry entry a ``--source`` value names: a digit or /dev path, a URL, or a file."""
-    if target.isdigit() or target.startswith("/dev/video"):
+    if target.isdigit() or target.startswith(("/dev/video", "/dev/v4l/")):  # v4l/by-id, by-path: stable names
         return "device"
     if target.lower().startswith(STREAM_SCHEMES):
         return "stream"
@@ -525,7 +535,7 @@ class TargetPublisher:
 
 
 class StreamPolicy:
-    """The ``Policy`` interface over the streaming keys: publish a frame, wait for the chunk with its seq.
+    """The ``Policy`` interface over the streaming keys: publish a frame, wait for the chunk with its seq and stamp.
 
     The service keeps only the newest frame per robot, so a frame can be superseded; ``infer`` then times out
     and the executor treats that as no chunk (it holds), exactly as for a lost query.
@@ -537,6 +547,7 @@ class StreamPolicy:
         self.spec, self.robot_id, self.timeout_s = spec, robot_id, timeout_s
         self._cond = threading.Condition()
         self._replies: dict[int, protocol.ActionChunk | protocol.ErrorMessage] = {}
+        self._want: tuple[int, int] | None = None  # (seq, capture stamp) of the frame being waited for
         self._pub = session.declare_publisher(
             f"nr3d/{robot_id}/frame",
             congestion_control=zenoh.CongestionControl.DROP,
@@ -561,13 +572,26 @@ class StreamPolicy:
             log.warning("actions: ignored a malformed message: %s", e)
             return
         with self._cond:
+            # only the answer to the frame being waited for: a seq is reused by the next run of this client, so a
+            # late answer to another frame with this seq must not pass for this frame's (chunks echo its stamp)
+            want = self._want
+            if want is None or seq != want[0]:
+                return
+            if isinstance(reply, protocol.ActionChunk) and reply.frame_stamp_ns != want[1]:
+                return
             self._replies[seq] = reply
             while len(self._replies) > 16:
                 self._replies.pop(next(iter(self._replies)))
             self._cond.notify_all()
 
     def infer(self, obs: Observation) -> protocol.ActionChunk:
-        self._pub.put(encode_observation(obs, self.robot_id))
+        from nr3d_serve.remote import observation_to_frame
+
+        frame = observation_to_frame(obs, self.robot_id)
+        with self._cond:
+            self._replies.clear()  # whatever is here answered an earlier frame
+            self._want = (frame.seq, frame.stamp_ns)
+        self._pub.put(protocol.encode_frame(frame))
         deadline = time.monotonic() + self.timeout_s
         with self._cond:
             while obs.seq not in self._replies:
@@ -605,7 +629,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         action="append",
         required=True,
         metavar="SRC",
-        help="a camera, once per policy camera in the policy's order: a device index (0), /dev/videoN,"
+        help="a camera, once per policy camera in the policy's order: a device index (0), /dev/videoN or"
+        " /dev/v4l/by-id/...,"
         " a video file, or a stream URL (rtsp://..., http://...)",
     )
     p.add_argument(
@@ -652,14 +677,18 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _load_intrinsics(path: str | None) -> dict[str, np.ndarray]:
+def _load_intrinsics(path: str | None, cameras: Sequence[str]) -> dict[str, np.ndarray]:
     if path is None:
         return {}
     try:
         d = json.loads(Path(path).read_text())
-        return {str(k): np.asarray(v, dtype=np.float32).reshape(3, 3) for k, v in d.items()}
+        given = {str(k): np.asarray(v, dtype=np.float32).reshape(3, 3) for k, v in d.items()}
     except (OSError, ValueError, TypeError, AttributeError) as e:
         raise ConfigError(f"--intrinsics {path!r}: expected a JSON object camera -> 3x3 numbers ({e})") from e
+    unknown = sorted(set(given) - set(cameras))
+    if unknown:  # a misspelt camera would silently fall back to --fov
+        raise ConfigError(f"--intrinsics {path!r} names cameras {unknown}; the policy's are {list(cameras)}")
+    return given
 
 
 def _wait_for_spec(remote: Any, timeout_s: float) -> PolicySpec:
@@ -698,7 +727,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"the policy reads cameras {list(spec.camera_names)}: give one --source for each, in that"
                 f" order (got {len(args.source)})"
             )
-        given = _load_intrinsics(args.intrinsics)
+        given = _load_intrinsics(args.intrinsics, spec.camera_names)
         for cam, src in zip(spec.cameras, args.source, strict=True):
             kw = dict(
                 intrinsics=given.get(cam.name), fov_deg=args.fov, timeout_s=args.timeout, loop=args.loop

@@ -324,6 +324,11 @@ class ChunkExecutor:
         try:
             obs = self._get_observation()
             chunk = self.policy.infer(obs)
+            if chunk.frame_stamp_ns and obs.stamp_ns and chunk.frame_stamp_ns != obs.stamp_ns:
+                raise Nr3dError(  # aligned to this frame's stamp, another frame's actions would pass as fresh
+                    f"executor: the chunk answers the frame captured at {chunk.frame_stamp_ns} ns (seq"
+                    f" {chunk.seq}), not this one ({obs.stamp_ns} ns, seq {obs.seq}); refusing it"
+                )
             self.add_chunk(chunk, obs.stamp_ns)
         except Nr3dError as e:  # camera stopped, link down, service refused: no chunk, hold, retry later
             self._failed(e, expected=True)

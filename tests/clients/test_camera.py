@@ -28,7 +28,7 @@ from nr3d_clients.camera import (
 from nr3d_serve import protocol
 from nr3d_serve.errors import ConfigError, TransportError
 from nr3d_serve.process import free_port
-from nr3d_serve.spec import KOCH_JOINTS, CameraSpec, PolicySpec, intrinsics_from_fov
+from nr3d_serve.spec import KOCH_JOINTS, CameraSpec, Observation, PolicySpec, intrinsics_from_fov
 from nr3d_serve.zenoh_config import build_zenoh_config, open_session
 
 H, W, N = 48, 64, 12
@@ -489,3 +489,159 @@ def test_the_robot_side_never_imports_torch_or_onnxruntime():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_stream_policy_never_takes_a_chunk_answering_another_frame_with_the_same_seq(zenoh_pair):
+    """A chunk on ``nr3d/<robot>/actions`` answering an earlier frame that had the same seq (the previous run of
+    nr3d-camera, whose seq also counted from 1, answered after this run subscribed) must not be taken for this
+    frame: the executor would align it to this frame's capture time and run actions computed from an old frame."""
+    from nr3d_clients.camera import StreamPolicy
+
+    service, camera = zenoh_pair
+    spec = joint_spec(KOCH_JOINTS, 8, 8)
+    pub = service.declare_publisher("nr3d/koch1/actions")
+
+    def chunk_for(seq: int, stamp_ns: int, value: float) -> bytes:
+        c = protocol.ActionChunk(np.full((4, 6), value, np.float32), spec.action_names, seq, stamp_ns)
+        return protocol.encode_actions(c, robot_id="koch1")
+
+    def answer(sample) -> None:  # a service: echoes the frame's seq and capture stamp, as nr3d-serve does
+        f = protocol.decode_frame(sample.payload.to_bytes())
+        pub.put(chunk_for(f.seq, f.stamp_ns, 1.0))
+
+    sub = service.declare_subscriber("nr3d/koch1/frame", answer)
+    policy = StreamPolicy(camera, "koch1", spec, timeout_s=1.0)
+    k = intrinsics_from_fov(8, 8, 60.0)
+
+    def obs(seq: int) -> Observation:
+        return Observation({"front": np.zeros((8, 8, 3), np.uint8)}, np.zeros(6, np.float32), {"front": k},
+                           seq=seq, stamp_ns=protocol.now_ns())  # fmt: skip
+
+    try:
+        deadline = time.monotonic() + 10
+        while True:  # the link comes up
+            try:
+                policy.infer(obs(1))
+                break
+            except TransportError:
+                assert time.monotonic() < deadline, "the fake service never answered"
+        # the previous run's frame 5, captured 3 s ago, answered now
+        pub.put(chunk_for(5, protocol.now_ns() - 3_000_000_000, 0.0))
+        time.sleep(0.3)
+        o = obs(5)
+        got = policy.infer(o)
+        assert got.frame_stamp_ns == o.stamp_ns, "took the chunk computed from another frame with seq 5"
+        np.testing.assert_array_equal(got.actions, 1.0)
+    finally:
+        policy.close()
+        sub.undeclare()
+        pub.undeclare()
+
+
+class _FakeDevice:
+    """A V4L2 device as cv2.VideoCapture shows it: 640x480 unless asked for another size; the first one opened
+    is unplugged after a few frames."""
+
+    opened = 0
+
+    def __init__(self, *_: object) -> None:
+        type(self).opened += 1
+        self.unplug_after = 3 if type(self).opened == 1 else None
+        self.w, self.h, self.reads = 640, 480, 0
+
+    def isOpened(self) -> bool:
+        return True
+
+    def set(self, prop: int, v: float) -> bool:
+        if prop == cv2.CAP_PROP_FRAME_WIDTH:
+            self.w = int(v)
+        elif prop == cv2.CAP_PROP_FRAME_HEIGHT:
+            self.h = int(v)
+        return True
+
+    def get(self, prop: int) -> float:
+        return 30.0 if prop == cv2.CAP_PROP_FPS else 0.0
+
+    def read(self):
+        self.reads += 1
+        time.sleep(0.01)
+        if self.unplug_after is not None and self.reads > self.unplug_after:
+            return False, None
+        return True, np.zeros((self.h, self.w, 3), np.uint8)
+
+    def release(self) -> None:
+        pass
+
+
+def test_a_replugged_device_is_asked_for_its_size_again(monkeypatch):
+    """A device opened with ``size=(w, h)`` and re-plugged comes back at the driver's default size unless the
+    reopened capture is asked for that size again; the source then ended ("delivers 640x480 frames where it
+    delivered 320x240") instead of resuming."""
+    from nr3d_clients import camera
+
+    monkeypatch.setattr(camera, "RECONNECT_S", 0.05)
+    monkeypatch.setattr(_FakeDevice, "opened", 0)
+    monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _FakeDevice())
+    src = CaptureSource(0, "front", kind="device", size=(320, 240), fov_deg=60.0, timeout_s=0.3)
+    try:
+        frames, deadline = 0, time.monotonic() + 10
+        while frames < 8 and time.monotonic() < deadline:
+            try:
+                rgb, _ = src.read()
+                assert rgb.shape == (240, 320, 3)
+                frames += 1
+            except TransportError as e:
+                assert "delivered no new frame" in str(e), e  # not "stopped delivering"
+        assert _FakeDevice.opened >= 2 and frames >= 8
+    finally:
+        src.close()
+
+
+def test_stable_device_paths_are_devices_not_missing_video_files():
+    """/dev/v4l/by-id/... (a symlink to /dev/videoN that keeps naming the same USB camera across reboots and
+    re-plugs, where /dev/videoN numbers swap) is a device; it used to be taken for a video file and refused
+    as missing, which pushed multi-camera robots to /dev/videoN and its reordering."""
+    assert source_kind("/dev/v4l/by-id/usb-046d_HD_Pro_Webcam_C920-video-index0") == "device"
+    assert source_kind("/dev/v4l/by-path/pci-0000:00:14.0-usb-0:2:1.0-video-index0") == "device"
+
+
+class _ResizingStream(_FakeDevice):
+    """A stream that switches to another resolution after a few frames, without a failed read."""
+
+    def read(self):
+        self.reads += 1
+        time.sleep(0.01)
+        return True, np.zeros((48, 64, 3) if self.reads <= 3 else (96, 128, 3), np.uint8)
+
+
+def test_a_camera_that_changes_resolution_mid_stream_stops_rather_than_mislabelling_its_intrinsics(
+    monkeypatch,
+):
+    """The intrinsics are for the first frame's size; the observation builder scales them from whatever size
+    a frame has, so a 128x96 frame would go out with 64x48 intrinsics scaled as if they were 128x96's."""
+    from nr3d_clients import camera
+
+    monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _ResizingStream())
+    src = CaptureSource("rtsp://cam/x", "front", kind="stream", fov_deg=60.0, timeout_s=0.3)
+    try:
+        with pytest.raises(TransportError, match=r"stopped delivering: it now delivers 128x96 frames"):
+            for _ in range(20):
+                rgb, _ = src.read()
+                assert rgb.shape == (48, 64, 3)
+    finally:
+        src.close()
+
+
+def test_intrinsics_for_a_camera_the_policy_does_not_read_are_refused(tmp_path):
+    """nr3d-camera --intrinsics (said to override --fov) with a misspelt camera used to be ignored without a
+    word, so with --fov given that camera ran on field-of-view intrinsics instead of its calibration."""
+    from nr3d_clients.camera import _load_intrinsics
+
+    path = tmp_path / "k.json"
+    k = intrinsics_from_fov(48, 64, 60.0).tolist()
+    path.write_text(json.dumps({"Front": k}))
+    with pytest.raises(ConfigError, match=r"names cameras \['Front'\]; the policy's are \['front'\]"):
+        _load_intrinsics(str(path), ("front",))
+    path.write_text(json.dumps({"front": k}))
+    assert set(_load_intrinsics(str(path), ("front",))) == {"front"}
+    assert source_kind("/dev/shm/clip.mp4") == "video"  # a file on tmpfs is still a file

@@ -431,3 +431,20 @@ def test_only_the_ticker_runs_at_its_raised_priority_not_the_inference_workers_i
     assert policy.calls >= 2  # several workers, all started by the raised ticker
     assert seen["worker"] == {normal[0]}, f"workers ran under {seen['worker']}, expected {normal[0]} (normal)"
     assert (os.sched_getscheduler(0), os.sched_getparam(0)) == normal  # the caller's own is restored
+
+
+def test_a_chunk_that_answers_another_frame_is_refused():
+    """The plan ages a chunk by the stamp of the frame the executor sent; a policy (transport) that hands back
+    the answer to another frame (the same seq from an earlier run, a late reply) must not have it run as fresh."""
+
+    class Replaying(TaggedPolicy):
+        def infer(self, obs: Observation) -> ActionChunk:
+            c = super().infer(obs)
+            c.frame_stamp_ns = obs.stamp_ns - 5_000_000_000  # computed from a frame 5 s old
+            return c
+
+    clock, sent = Clock(), []
+    ex = make_executor(Replaying(make_spec()), clock, sent, merge="latest")
+    recs = tick(ex, clock, 5)
+    assert all(r.action is None for r in recs) and sent == []
+    assert ex.stats.request_errors >= 1 and "answers the frame captured" in ex.stats.last_error
