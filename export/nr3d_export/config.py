@@ -165,13 +165,19 @@ class PolicyConfig:
         _check_int(s, "chunk_size", self.chunk_size, 1)
         _check_float(s, "fps", self.fps, 0.0, 1e6, True, False)
         _check_choice(s, "backbone", self.backbone, BACKBONES)
-        if not self.cnn_channels or not all(isinstance(c, int) and c >= 8 for c in self.cnn_channels):
+        if (
+            not isinstance(self.cnn_channels, tuple)
+            or not self.cnn_channels
+            or not all(isinstance(c, int) and c >= 8 for c in self.cnn_channels)
+        ):
             _fail(s, "cnn_channels", self.cnn_channels, "a non-empty tuple of integers >= 8")
         _check_choice(s, "norm", self.norm, NORMS)
         if self.norm == "group" and self.backbone == "cnn" and any(c % 8 for c in self.cnn_channels):
             _fail(s, "cnn_channels", self.cnn_channels, "multiples of 8 with norm='group'")
         if self.backbone == "vit":
             _check_int(s, "vit_patch", self.vit_patch, 2)
+            for name in ("vit_dim", "vit_depth", "vit_heads"):
+                _check_int(s, name, getattr(self, name), 1)
             if any(v % self.vit_patch for v in self.image_size):
                 _fail(
                     s,
@@ -216,7 +222,11 @@ class PolicyConfig:
                 self.depth_model_path,
                 "a local directory with Depth Anything V2 weights",
             )
-        if not self.depth_channels or not all(isinstance(c, int) and c >= 4 for c in self.depth_channels):
+        if (
+            not isinstance(self.depth_channels, tuple)
+            or not self.depth_channels
+            or not all(isinstance(c, int) and c >= 4 for c in self.depth_channels)
+        ):
             _fail(s, "depth_channels", self.depth_channels, "a non-empty tuple of integers >= 4")
         _check_int(s, "depth_scale", self.depth_scale, 1, 8)
         if self.depth_scale > 1 and any(d % self.depth_scale for d in self.image_size):
@@ -240,7 +250,11 @@ class PolicyConfig:
         _check_float(s, "kl_weight", self.kl_weight, 0.0, 1e6, False, False)
         _check_choice(s, "continuous_loss", self.continuous_loss, CONTINUOUS_LOSSES)
         _check_choice(s, "binary_output", self.binary_output, BINARY_OUTPUTS)
-        if not self.down_dims or not all(isinstance(c, int) and c >= 1 for c in self.down_dims):
+        if (
+            not isinstance(self.down_dims, tuple)
+            or not self.down_dims
+            or not all(isinstance(c, int) and c >= 1 for c in self.down_dims)
+        ):
             _fail(s, "down_dims", self.down_dims, "a non-empty tuple of positive integers")
         _check_int(s, "n_groups", self.n_groups, 1)
         if self.head == "diffusion":

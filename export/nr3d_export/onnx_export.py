@@ -83,6 +83,11 @@ class ExportOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or v < (0 if name == "random_samples" else 1):
                 raise ConfigError(f"export option {name} must be a positive integer, got {v!r}")
+        if self.verify and self.random_samples == 0 and self.data is None:
+            raise ConfigError(
+                "--random-samples 0 without --data leaves no parity check to verify the export with; give"
+                " --data DATASET, a positive --random-samples, or --no-verify"
+            )
         ops = tuple(self.int8_ops)
         if not ops or len(set(ops)) != len(ops) or not set(ops) <= set(INT8_OPS):
             raise ConfigError(
@@ -343,8 +348,9 @@ def _triton_name(out_path: Path, opts: ExportOptions) -> str:
     return opts.triton_name or out_path.name.removesuffix(".onnx")
 
 
-def _check_targets(out_path: Path, opts: ExportOptions) -> None:
-    """ConfigError naming the path when an output cannot be written; before any work, so nothing is written."""
+def _check_targets(out_path: Path, opts: ExportOptions, keep: tuple[Path, ...] = ()) -> None:
+    """ConfigError naming the path when an output cannot be written, or would delete one of ``keep`` (the
+    checkpoint); before any work, so nothing is written."""
     for path in (out_path, *([int8_path_for(out_path)] if opts.int8 else [])):
         if path.is_dir():
             raise ConfigError(f"output path {str(path)!r} is a directory; expected the path of an .onnx file")
@@ -358,6 +364,13 @@ def _check_targets(out_path: Path, opts: ExportOptions) -> None:
         from .triton import check_triton_target
 
         check_triton_target(opts.triton, _triton_name(out_path, opts), opts.triton_max_batch)
+        entry = (Path(opts.triton) / _triton_name(out_path, opts)).resolve()
+        for path in (out_path, *([int8_path_for(out_path)] if opts.int8 else []), *keep):
+            if path.resolve().is_relative_to(entry):
+                raise ConfigError(
+                    f"{str(path)!r} lies inside the Triton entry {str(entry)!r}, which the export replaces"
+                    " whole; choose another --triton DIR, --triton-name or -o"
+                )
 
 
 def _full_config(policy: torch.nn.Module, config: dict[str, Any] | None, spec: PolicySpec) -> dict[str, Any]:
@@ -532,8 +545,17 @@ def export_checkpoint(
         raise ConfigError(f"output path must end in .onnx, got {str(out)!r}")
     if out.resolve() == ckpt_path.resolve():
         raise ConfigError(f"output path {str(out)!r} is the checkpoint itself")
+    _check_targets(out, options or ExportOptions(), keep=(ckpt_path,))
     _check_not_onnx(ckpt_path)
     loaded = load_checkpoint(ckpt_path)
+    nonfinite = [
+        k for k, v in loaded.policy.state_dict().items() if v.is_floating_point() and not v.isfinite().all()
+    ]
+    if nonfinite:
+        raise CheckpointError(
+            f"checkpoint {str(ckpt_path)!r} holds NaN or infinite weights in {len(nonfinite)} tensors"
+            f" ({nonfinite[:3]}): its training diverged; export an earlier checkpoint"
+        )
     extra: dict[str, Any] = {"checkpoint": ckpt_path.name, "checkpoint_step": int(loaded.step)}
     defaults = fov_default_intrinsics(loaded.extra.get("recipe"), loaded.policy.spec())
     if defaults is not None:

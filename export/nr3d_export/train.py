@@ -520,8 +520,11 @@ def train(
                 ) from e
             reset_lr_settings(opt, groups)
         try:
-            if ema is not None and "train_weights" in extra:
-                ema.load_state_dict(policy.state_dict())  # the checkpoint's policy holds the EMA weights
+            # the checkpoint's policy holds the EMA weights, train_weights the raw ones: go on from the raw ones
+            # also when EMA is now off (the optimizer state belongs to them, not to the average)
+            if "train_weights" in extra:
+                if ema is not None:
+                    ema.load_state_dict(policy.state_dict())
                 policy.load_state_dict(extra["train_weights"])
             hist = extra.get("history", {})
             train_curve = [(int(s), float(v)) for s, v in hist.get("train", [])]
@@ -565,10 +568,23 @@ def train(
 
     last_good: tuple[Path, int] | None = None
 
+    def last_good_text() -> str:
+        if last_good is None:
+            return "no checkpoint was written yet"
+        return f"last good checkpoint: {str(last_good[0])!r} (step {last_good[1]})"
+
     def checkpoint(at: int) -> None:
         nonlocal last_good
         if rank != 0:
             return
+        # a finite loss can still give non-finite gradients (and Adam then NaN weights): never overwrite the
+        # last good checkpoint with them
+        bad = [k for k, v in policy.state_dict().items() if v.is_floating_point() and not v.isfinite().all()]
+        if bad:
+            raise TrainingDiverged(
+                f"weights became NaN or infinite by step {at} ({bad[:3]}); {last_good_text()}."
+                " Lower --lr or check the data"
+            )
         rng = {
             "torch": torch.get_rng_state(),
             "sampler": sampler.get_state(),
@@ -616,13 +632,9 @@ def train(
             batch = {k: v.to(dev, non_blocking=True) for k, v in train_data.batch(ks).items()}
             loss, terms = model(batch)
             if not torch.isfinite(loss):
-                where = (
-                    f"last good checkpoint: {str(last_good[0])!r} (step {last_good[1]})"
-                    if last_good
-                    else "no checkpoint was written yet"
-                )
                 raise TrainingDiverged(
-                    f"loss became {float(loss.detach())} at step {step} (terms {terms}); {where}. Lower --lr or check the data"
+                    f"loss became {float(loss.detach())} at step {step} (terms {terms}); {last_good_text()}."
+                    " Lower --lr or check the data"
                 )
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -77,6 +77,26 @@ def check_triton_target(root: str | Path, name: str, max_batch_size: int = 8) ->
         raise ConfigError(
             f"Triton repository root {str(root)!r} {problem}; expected a directory to write into (--triton DIR)"
         )
+    # the entry replaces root/name whole: refuse anything there that is not a Triton model entry (a run
+    # directory holding the checkpoint, a source tree), which would be deleted with no way back
+    target = Path(root) / name
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        what = "is not a directory"
+    elif target.exists():
+        foreign = sorted(
+            e.name
+            for e in target.iterdir()
+            if not (e.name == "config.pbtxt" and e.is_file())
+            and not (e.name.isdigit() and e.is_dir() and not e.is_symlink())
+        )
+        what = f"holds {foreign[:5]}, not only config.pbtxt and version directories" if foreign else None
+    else:
+        what = None
+    if what is not None:
+        raise ConfigError(
+            f"Triton entry {str(target)!r} exists and {what}: the export would replace it whole. Choose"
+            " another --triton DIR or --triton-name, or remove it"
+        )
 
 
 def triton_files(

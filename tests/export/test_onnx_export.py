@@ -570,3 +570,60 @@ def test_console_script(checkpoint: Path, tmp_path: Path) -> None:
     assert "max abs action error" in done.stdout and f"wrote {out}" in done.stdout
     sess = ort.InferenceSession(str(out))
     assert sess.run(None, observation(1, 0, "act"))[0].shape == (1, 8, 6)
+
+
+def test_triton_entry_never_replaces_a_directory_that_is_not_one(tmp_path: Path, capsys) -> None:
+    """--triton replaces root/name whole: a run directory holding the checkpoint (or any other directory) named
+    like the entry must be refused, not deleted; and no output may lie inside the entry it replaces."""
+    run = tmp_path / "runs" / "arm"
+    run.mkdir(parents=True)
+    cfg = small_config("act")
+    ckpt = run / "ckpt.pt"
+    save_checkpoint(ckpt, make_policy(cfg), cfg)
+    (run / "notes.txt").write_text("keep me")
+    before = _tree(tmp_path)
+    rc = main([str(ckpt), "--no-verify", "--triton", str(tmp_path / "runs"), "--triton-name", "arm"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "not only config.pbtxt" in err, err
+    assert _tree(tmp_path) == before  # the checkpoint, the notes: all still there, nothing written
+    # an output inside the entry: the int8 file would be deleted by the entry's rename
+    repo = tmp_path / "repo"
+    assert main([str(ckpt), "--no-verify", "--triton", str(repo), "--triton-name", "a"]) == 0
+    capsys.readouterr()
+    rc = main(
+        [
+            str(ckpt),
+            "--no-verify",
+            "-o",
+            str(repo / "a" / "1" / "m.onnx"),
+            "--triton",
+            str(repo),
+            "--triton-name",
+            "a",
+        ]
+    )
+    assert rc == 2 and "inside the Triton entry" in capsys.readouterr().err
+    # re-exporting over an entry nr3d-export wrote is still fine
+    assert main([str(ckpt), "--no-verify", "--triton", str(repo), "--triton-name", "a"]) == 0
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_not_exported(
+    checkpoint: Path, tmp_path: Path, capsys
+) -> None:
+    payload = torch.load(checkpoint, weights_only=True)
+    name = next(k for k, v in payload["state_dict"].items() if v.is_floating_point())
+    payload["state_dict"][name].view(-1)[0] = float("nan")
+    bad = tmp_path / "diverged.pt"
+    torch.save(payload, bad)
+    for flags in (["--no-verify"], []):
+        rc = main([str(bad), *flags])
+        err = capsys.readouterr().err
+        assert rc == 2 and "NaN or infinite weights" in err and name in err, err
+        assert not (tmp_path / "diverged.onnx").exists()
+
+
+def test_verification_without_any_parity_source_is_refused(checkpoint: Path, tmp_path: Path, capsys) -> None:
+    rc = main([str(checkpoint), "--random-samples", "0"])
+    assert rc == 2 and "no parity check" in capsys.readouterr().err
+    assert not (tmp_path / "c.onnx").exists()
+    assert main([str(checkpoint), "--random-samples", "0", "--no-verify"]) == 0

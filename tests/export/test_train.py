@@ -564,3 +564,79 @@ def test_training_leaves_denormal_floats_as_it_found_them(dataset, tmp_path):
     argv = [str(dataset), "--out", str(tmp_path / "d.pt"), "--steps", "1", "--batch-size", "2", "--quiet"]
     assert main([*argv, *SET_ARGS]) == 0
     assert (torch.tensor([1e-38]) / 10).item() != 0.0
+
+
+def test_resume_with_ema_turned_off_trains_on_the_raw_weights_not_the_ema(dataset, tmp_path):
+    """An EMA run's checkpoint holds the EMA weights and the raw ones in extra['train_weights']; resuming with
+    ema_decay=0 must go on from the raw weights (those the optimizer state belongs to), not the average."""
+    out = tmp_path / "ema.pt"
+    train(
+        dataset,
+        _small_cfg(steps=8, batch_size=2, val_every=100, ema_decay=0.5),
+        out,
+        stop_after=3,
+        progress=False,
+    )
+    first = load_checkpoint(out)
+    raw = first.extra["train_weights"]
+    ema = first.policy.state_dict()
+    names = [n for n, _ in first.policy.named_parameters()]
+    assert any(not torch.equal(raw[n], ema[n]) for n in names)
+    # one more step at a negligible lr: the saved weights are where the resumed run started
+    train(
+        dataset,
+        None,
+        out,
+        resume=True,
+        overrides={"ema_decay": 0.0, "lr": 1e-12},
+        stop_after=4,
+        progress=False,
+    )
+    after = load_checkpoint(out).policy.state_dict()
+    for n in names:
+        torch.testing.assert_close(after[n], raw[n], rtol=0, atol=1e-6)
+
+
+def test_non_finite_weights_never_overwrite_the_last_good_checkpoint(dataset, tmp_path, monkeypatch):
+    """A finite loss whose gradient is NaN turns every weight NaN in the update; the next checkpoint must not be
+    written over the good one (and then be called 'last good')."""
+    from nr3d_export.model.policy import Nr3dPolicy
+    from nr3d_export.train import TrainingDiverged
+
+    real, calls = Nr3dPolicy.loss, []
+
+    def loss(self, batch):
+        value, terms = real(self, batch)
+        calls.append(1)
+        if len(calls) == 4:  # forward finite, backward NaN: sqrt'(0) = inf times the where's 0
+            p = next(self.parameters())
+            value = value + torch.where(torch.tensor(True), torch.zeros(()), torch.sqrt(p.sum() * 0))
+        return value, terms
+
+    monkeypatch.setattr(Nr3dPolicy, "loss", loss)
+    out = tmp_path / "run.pt"
+    with pytest.raises(TrainingDiverged, match=r"step 2\)"):
+        train(dataset, _small_cfg(steps=6, batch_size=2, val_every=100, ckpt_every=2), out, progress=False)
+    ck = load_checkpoint(out)
+    assert ck.step == 2
+    assert all(v.isfinite().all() for v in ck.policy.state_dict().values() if v.is_floating_point())
+
+
+def test_set_with_a_number_for_a_list_field_exits_2(dataset, tmp_path, capsys):
+    for item, field in (("cnn_channels=64", "cnn_channels"), ("down_dims=64", "down_dims")):
+        code = main([str(dataset), "--out", str(tmp_path / "x.pt"), "--quiet", "--set", item])
+        err = capsys.readouterr().err
+        assert code == 2 and f"policy.{field} = 64 is invalid" in err, err
+    code = main(
+        [
+            str(dataset),
+            "--out",
+            str(tmp_path / "x.pt"),
+            "--quiet",
+            "--set",
+            "backbone=vit",
+            "--set",
+            "vit_heads=0",
+        ]
+    )
+    assert code == 2 and "policy.vit_heads = 0 is invalid" in capsys.readouterr().err
