@@ -187,6 +187,16 @@ class _RunningStats:
         self.lo = np.minimum(self.lo, rows.min(0))
         self.hi = np.maximum(self.hi, rows.max(0))
 
+    def update_pixels(self, hist: np.ndarray) -> None:
+        """Add pixels given as per-channel counts of each uint8 value, (C, 256) (see :func:`_pixel_counts`)."""
+        v = np.arange(256) / 255.0
+        self.n += int(hist[0].sum())
+        self.s += hist @ v
+        self.ss += hist @ (v * v)
+        seen = hist > 0
+        self.lo = np.minimum(self.lo, np.where(seen, v, np.inf).min(1))
+        self.hi = np.maximum(self.hi, np.where(seen, v, -np.inf).max(1))
+
     def to_dict(self, count: int, image: bool = False) -> dict[str, Any]:
         mean = self.s / max(self.n, 1)
         std = np.sqrt(np.maximum(self.ss / max(self.n, 1) - mean * mean, 0.0))
@@ -194,6 +204,16 @@ class _RunningStats:
         # LeRobot stores image stats as (C, 1, 1) so they broadcast over (C, H, W) tensors.
         shaped = {k: (v.reshape(-1, 1, 1) if image else v).tolist() for k, v in out.items()}
         return {**shaped, "count": [int(count)]}
+
+
+def _pixel_counts(frames: Sequence[np.ndarray]) -> np.ndarray:
+    """(3, 256) counts of each value per channel of uint8 (H, W, 3) frames, one frame at a time: exact image
+    statistics without a float copy of the episode (8 bytes a value, 24x the frames with its square)."""
+    hist = np.zeros((3, 256), np.int64)
+    for f in frames:
+        for ch in range(3):
+            hist[ch] += np.bincount(f[..., ch].ravel(), minlength=256)
+    return hist
 
 
 @dataclass
@@ -252,6 +272,12 @@ class LeRobotWriter:
             ) from e
         if any(h <= 0 or w <= 0 for h, w in self.sizes.values()):
             raise ConfigError(f"LeRobotWriter: image sizes must be positive, got {self.sizes}")
+        if video and any(h % 2 or w % 2 for h, w in self.sizes.values()):
+            # yuv420p halves both sides: OpenCV's writer silently crops an odd one, and the reader refuses it
+            raise ConfigError(
+                f"LeRobotWriter: video frames need even heights and widths, got {self.sizes};"
+                " use even sizes or video=False (PNG frames)"
+            )
         self.state_names = tuple(state_names)
         self.action_names = tuple(action_names)
         if not self.action_names:
@@ -424,6 +450,7 @@ class LeRobotWriter:
                     pngs.append({"bytes": buf.tobytes(), "path": None})
                 cols[key] = pa.array(pngs, _IMAGE_TYPE)
         table = pa.table(cols)
+        pixels = {c: _pixel_counts(ep.images[c]) for c in self.cameras}  # before anything is written
         self._append_depth(ep)
         try:
             self._write_rows(table)
@@ -438,7 +465,7 @@ class LeRobotWriter:
                 f"{self._broken}; the dataset cannot be finished: abort() and record again"
             ) from e
         for c in self.cameras:
-            self._stats[IMAGE_PREFIX + c].update(np.stack(ep.images[c]).reshape(-1, 3) / 255.0)
+            self._stats[IMAGE_PREFIX + c].update_pixels(pixels[c])
         if self.state_names:
             self._stats[STATE_KEY].update(state)
         self._stats[ACTION_KEY].update(action)
@@ -484,8 +511,10 @@ class LeRobotWriter:
             self._write_meta()
             for c in self.depth_cameras:
                 self._write_depth(c)
-        except Exception as e:
-            self._broken = f"finalize failed ({e})"
+        except BaseException as e:  # Ctrl-C too: the temp directory is half written
+            self._broken = f"finalize failed ({e!r})"
+            if not isinstance(e, Exception):
+                raise
             raise DatasetError(f"{self._broken}; nothing was moved to {str(self.root)!r}: abort() it") from e
         if self.root.exists():  # only with overwrite=True (checked in __init__)
             old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
@@ -515,7 +544,12 @@ class LeRobotWriter:
         if self._closed:
             return
         if exc_type is None:
-            self.finalize()
+            try:
+                self.finalize()
+            except BaseException:
+                if self._broken:  # cannot be finished: nothing outside the block can use the temp directory
+                    self.abort()
+                raise
         else:
             self.abort()
 
