@@ -642,3 +642,40 @@ def test_config_names_and_dataset_without_intrinsics(tmp_path) -> None:
         resolve_intrinsics_mode(dataclasses.replace(cfg, intrinsics="implicit"), False).intrinsics
         == "implicit"
     )
+
+
+# ----------------------------------------------------------------------------------------- review findings
+
+
+def test_load_pretrained_takes_a_real_r3m_file_with_its_language_head(tmp_path) -> None:
+    # R3M's model.pt ('r3m' key, DataParallel names) also holds the language reward head: module.lang_enc.*
+    # (DistilBERT) and module.lang_rew.*; R3M's own loader drops them (remove_language_head)
+    sd = _torchvision_resnet18_state_dict()
+    r3m = {f"module.convnet.{k}": v for k, v in sd.items() if not k.startswith("fc.")}  # R3M: fc = Identity
+    r3m["module.lang_enc.model.embeddings.word_embeddings.weight"] = torch.randn(10, 4)
+    r3m["module.lang_rew.pred.0.weight"] = torch.randn(4, 4)
+    torch.save({"r3m": r3m}, tmp_path / "model.pt")
+    model = ResNet("resnet18")
+    skipped = load_pretrained(model, tmp_path / "model.pt")
+    assert sorted(skipped) == sorted(k for k in r3m if ".lang_" in k)
+    torch.testing.assert_close(model.conv1.weight, sd["conv1.weight"])
+
+
+def test_torch_policy_refuses_non_positive_focal_lengths() -> None:
+    # the ONNX runtime refuses fx, fy <= 0 (nr3d_serve.runtime._check_k); the torch path returned NaN actions
+    tp = TorchPolicy(build_policy(small_cfg("act")))
+    obs = Observation(
+        images={c: np.full((H, W, 3), 128, np.uint8) for c in tp.policy.cfg.cameras},
+        state=np.zeros(6, np.float32),
+    )
+    for fx, fy in ((0.0, 0.0), (-30.0, 30.0), (30.0, 0.0)):
+        k = np.array([[fx, 0, W / 2], [0, fy, H / 2], [0, 0, 1]], np.float32)
+        with pytest.raises(InputError, match="focal"):
+            tp.infer(Observation(obs.images, obs.state, {c: k for c in tp.policy.cfg.cameras}))
+
+
+def test_smallest_step_embedding_the_config_allows_is_finite() -> None:
+    from nr3d_export.model.diffusion import StepEmbedding
+
+    cfg = small_cfg("diffusion", step_embed_dim=2)  # accepted by PolicyConfig (>= 2, even)
+    assert torch.isfinite(StepEmbedding(cfg.step_embed_dim)(torch.tensor([0, 7, 19]))).all()

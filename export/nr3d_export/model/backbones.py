@@ -125,14 +125,17 @@ _PREFIXES = ("module.", "convnet.", "backbone.", "model.", "encoder.", "resnet."
 
 
 _RUNNING_STATS = ("running_mean", "running_var", "num_batches_tracked")
+# R3M's model.pt also holds its language reward head (DistilBERT encoder and reward MLP); R3M's own loader
+# drops these before use as a visual encoder (its remove_language_head)
+_R3M_LANGUAGE = ("lang_enc.", "lang_rew.")
 
 
 def load_pretrained(model: nn.Module, path: str | Path) -> list[str]:
     """Load a local torchvision-style ResNet state dict (or R3M / DataParallel-prefixed) into ``model``.
 
-    Skipped, and returned by name: the classifier ``fc.*``, and a norm layer's running statistics where the
-    model's norm keeps none (GroupNorm models). ``num_batches_tracked`` may be absent (older torchvision files):
-    BatchNorm then keeps its own counter. Any other key the model lacks (a deeper ResNet's extra blocks, another
+    Skipped, and returned by name: the classifier ``fc.*``, R3M's language head (``lang_enc.*``, ``lang_rew.*``)
+    and a norm layer's running statistics where the model's norm keeps none (GroupNorm models).
+    ``num_batches_tracked`` may be absent (older torchvision files): BatchNorm then keeps its own counter. Any other key the model lacks (a deeper ResNet's extra blocks, another
     network), a missing weight or a mis-shaped one raises CheckpointError naming the file and the keys.
     """
     path = Path(path)
@@ -166,8 +169,9 @@ def load_pretrained(model: nn.Module, path: str | Path) -> list[str]:
             clean[name] = v
             continue
         layer, _, leaf = name.rpartition(".")
-        if name.startswith("fc.") or (leaf in _RUNNING_STATS and f"{layer}.weight" in own):
-            skipped.append(k)  # the classifier; statistics of a norm the model keeps none of (GroupNorm)
+        if name.startswith(("fc.", *_R3M_LANGUAGE)) or (leaf in _RUNNING_STATS and f"{layer}.weight" in own):
+            # the classifier; R3M's language head; statistics of a norm the model keeps none of (GroupNorm)
+            skipped.append(k)
         else:
             unexpected.append(k)
     if unexpected:

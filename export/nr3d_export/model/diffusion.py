@@ -49,7 +49,7 @@ class StepEmbedding(nn.Module):
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
         freq = torch.exp(
-            torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / (half - 1))
+            torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / max(half - 1, 1))
         )
         arg = t.float()[:, None] * freq[None]  # (B, half)
         return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))

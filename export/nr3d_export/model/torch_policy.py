@@ -50,6 +50,11 @@ class TorchPolicy:
         k = np.asarray(k, dtype=np.float32)
         if k.shape != (3, 3) or not np.isfinite(k).all():
             raise InputError(f"camera {name!r}: intrinsics must be a finite 3x3 matrix, got shape {k.shape}")
+        # refused as the service refuses them: X = d (u - cx) / fx would be inf or NaN
+        if not (k[0, 0] > 0 and k[1, 1] > 0):
+            raise InputError(
+                f"camera {name!r}: focal lengths must be positive, got fx={float(k[0, 0])}, fy={float(k[1, 1])}"
+            )
         if img.shape[:2] != (h, w):
             k = scale_intrinsics(k, w / img.shape[1], h / img.shape[0])
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
