@@ -212,6 +212,7 @@ def build_graph(policy: torch.nn.Module, *, opset: int = DEFAULT_OPSET) -> onnx.
     del model.graph.input[:]
     model.graph.input.extend(inputs)
     _check_io(model, spec, h, w)
+    _pin_actions_shape(model, spec)
     return model
 
 
@@ -228,6 +229,21 @@ def _check_io(model: onnx.ModelProto, spec: PolicySpec, h: int, w: int) -> None:
             f"exported graph has inputs {names} -> {[o.name for o in model.graph.output]};"
             f" the contract wants {want} -> ['actions']"
         )
+
+
+def _pin_actions_shape(model: onnx.ModelProto, spec: PolicySpec) -> None:
+    """Declare ``actions`` as (B, chunk_size, action_dim): the tracer leaves the chunk axis symbolic for ACT
+    (a Concat of the query tokens), so readers of the graph (Triton's config.pbtxt, netron) would see ``-1``."""
+    dims = model.graph.output[0].type.tensor_type.shape.dim
+    want = (spec.chunk_size, spec.action_dim)
+    got = [d.dim_value if d.HasField("dim_value") else None for d in dims]
+    if len(dims) != 3 or any(g is not None and g != w for g, w in zip(got[1:], want, strict=True)):
+        raise ExportError(
+            f"exported graph's actions have dims {got}; the contract wants [B, {want[0]}, {want[1]}]"
+        )
+    for d, w in zip(list(dims)[1:], want, strict=True):
+        d.ClearField("dim_param")
+        d.dim_value = w
 
 
 def _bound_text(r: ParityReport) -> str:

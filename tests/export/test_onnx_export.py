@@ -28,6 +28,7 @@ from nr3d_export.onnx_export import (
     export_checkpoint,
     export_policy,
     main,
+    read_spec,
     weights_sha256,
 )
 from nr3d_export.onnx_verify import SENSITIVITY_FACTOR, sampler_sensitivity
@@ -368,6 +369,8 @@ def test_triton_repository(checkpoint: Path, tmp_path: Path) -> None:
     for name in ("images", "intrinsics", "state", "actions"):
         assert f'name: "{name}"' in cfg
     assert "dims: [ 2, 32, 48, 3 ]" in cfg and "TYPE_UINT8" in cfg and "dynamic_batching" in cfg
+    spec = read_spec(tmp_path / "c.onnx")
+    assert f"dims: [ {spec.chunk_size}, {spec.action_dim} ]" in cfg  # the chunk axis is declared, not -1
     assert (tmp_path / "repo/arm/1/model.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()
 
 
