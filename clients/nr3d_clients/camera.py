@@ -132,11 +132,15 @@ class CaptureSource(FrameSource):
                 raise TransportError(f"camera {name!r}: {kind} {target!r} opened but delivered no frame")
             h, w = bgr.shape[:2]
             self._k = _resolve_intrinsics(name, h, w, intrinsics, fov_deg)
+            first = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        except cv2.error as e:  # a driver or decoder error on the first frame, a frame that is not BGR
+            self._cap.release()
+            raise TransportError(f"camera {name!r}: {kind} {target!r} failed on its first frame: {e}") from e
         except BaseException:
             self._cap.release()  # no grab thread yet: this thread owns the capture
             raise
         self._cond = threading.Condition()
-        self._frame: tuple[np.ndarray, int] | None = (cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), time.time_ns())
+        self._frame: tuple[np.ndarray, int] | None = (first, time.time_ns())
         self._served = -1
         self._count = 0
         self._ended: str | None = None

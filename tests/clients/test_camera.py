@@ -645,3 +645,16 @@ def test_intrinsics_for_a_camera_the_policy_does_not_read_are_refused(tmp_path):
     path.write_text(json.dumps({"front": k}))
     assert set(_load_intrinsics(str(path), ("front",))) == {"front"}
     assert source_kind("/dev/shm/clip.mp4") == "video"  # a file on tmpfs is still a file
+
+
+class _TwoChannelDevice(_FakeDevice):
+    def read(self):
+        return True, np.zeros((48, 64, 2), np.uint8)  # e.g. raw YUYV handed over unconverted: not BGR
+
+
+def test_a_camera_whose_first_frame_opencv_cannot_convert_is_a_clear_error(monkeypatch):
+    from nr3d_clients import camera
+
+    monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _TwoChannelDevice())
+    with pytest.raises(TransportError, match=r"camera 'front': device 0 failed on its first frame"):
+        CaptureSource(0, "front", kind="device", fov_deg=60.0, timeout_s=0.3)
