@@ -199,3 +199,24 @@ def test_success_is_judged_on_one_physics_state(sims, monkeypatch):
     physics[0].join(5)
     assert stepped_inside == [False]  # the step waited for the whole check
     assert sim.clock() > t_before  # ... and then ran
+
+
+def test_a_cube_tumbling_across_the_block_is_not_a_stack(sims):
+    """Closed-loop eval stops at the first tick the check holds: a cube sliding over the block's top and off its far
+    edge passes through the stacked pose and must not count while it moves."""
+    sim = sims["stack_cube"]
+    sim.reset("stack_cube", 3)
+    sim.set_joint_positions(np.zeros(6))
+    block, _ = sim.object_pose("block")
+    adr = sim.model.joint("cube_free").qposadr[0]
+    vadr = sim.model.joint("cube_free").dofadr[0]
+    above = 2 * BLOCK_HALF[2] + CUBE_HALF + 0.02  # just over the block's top, 6 cm short of its centre
+    sim.data.qpos[adr : adr + 7] = [block[0] - 0.06, block[1], above, 1, 0, 0, 0]
+    sim.data.qvel[vadr : vadr + 6] = [0.9, 0.0, 0.3, 0.0, 0.0, 0.0]  # tossed across the block
+    task = get_task("stack_cube")
+    judged = []
+    for _ in range(30):
+        sim.step(1 / 30)
+        judged.append(task.success(sim))
+    assert sim.object_pose("cube")[0][2] == pytest.approx(CUBE_HALF, abs=0.002)  # it ended on the table
+    assert not any(judged), [i for i, ok in enumerate(judged) if ok]

@@ -44,6 +44,10 @@ AZ_RANGE = (math.radians(40.0), math.radians(140.0))
 GRIPPER_BODIES = ("hand", "finger")
 TOUCH_DIST = 0.02  # m, tool point to cube centre counts as a touch
 STACK_Z_TOL = 0.006  # m, cube centre height above the block top vs one cube half-height
+# A stack is a cube at rest on the block: one sliding or tumbling across the block's top (which then falls off)
+# passes through the stacked pose, and closed-loop evaluation stops at the first tick the check holds.
+REST_SPEED = 0.02  # m/s
+REST_SPIN = 0.5  # rad/s
 
 
 def episode_seed(split: str, index: int, base_seed: int = 0) -> int:
@@ -167,6 +171,13 @@ def _touch_success(sim: KochSim) -> bool:
     return _gripper_touches(sim, "cube") or float(np.linalg.norm(sim.tool_position() - cube)) < TOUCH_DIST
 
 
+def _at_rest(sim: KochSim, name: str) -> bool:
+    """Whether a free object is (nearly) still: its freejoint's linear (world) and angular (local) velocity."""
+    adr = sim.model.joint(f"{name}_free").dofadr[0]
+    v = sim.data.qvel[adr : adr + 6]
+    return bool(np.linalg.norm(v[:3]) < REST_SPEED and np.linalg.norm(v[3:]) < REST_SPIN)
+
+
 def _stack_success(sim: KochSim) -> bool:
     cube, _ = sim.object_pose("cube")
     block, bq = sim.object_pose("block")
@@ -180,7 +191,7 @@ def _stack_success(sim: KochSim) -> bool:
     height = math.copysign(1.0, rot[2, up]) * local[up]
     on_top = abs(height - (BLOCK_HALF[up] + CUBE_HALF)) < STACK_Z_TOL
     inside = all(abs(local[i]) < BLOCK_HALF[i] for i in range(3) if i != up)
-    return bool(on_top and inside and not _gripper_touches(sim, "cube"))
+    return bool(on_top and inside and _at_rest(sim, "cube") and not _gripper_touches(sim, "cube"))
 
 
 def _place_success(sim: KochSim) -> bool:
