@@ -17,7 +17,6 @@ diffusion heads (x_T of the DDIM sampler, drawn here from a seeded generator); o
 from __future__ import annotations
 
 import logging
-import math
 import os
 import struct
 import threading
@@ -35,7 +34,14 @@ import numpy as np
 from nr3d_serve.cpu import int8_saturation_warning
 from nr3d_serve.errors import CheckpointError, ConfigError, InputError, Nr3dError
 from nr3d_serve.protocol import EncodedImage, FrameMessage, as_float32
-from nr3d_serve.spec import ActionChunk, Observation, PolicySpec, intrinsics_from_fov, scale_intrinsics
+from nr3d_serve.spec import (
+    ActionChunk,
+    Observation,
+    PolicySpec,
+    check_intrinsics,
+    intrinsics_from_fov,
+    scale_intrinsics,
+)
 
 SUPPORTED_FORMAT_VERSIONS = ("1",)
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
@@ -232,7 +238,7 @@ def frame_to_observation(
         if intrinsics is not None and n in intrinsics and im.shape[:2] != (h0, w0):
             k = np.asarray(intrinsics[n], dtype=np.float64)
             if k.size == 9:  # a wrong shape is refused, naming the camera, by OnnxPolicy.prepare
-                _check_k(k.reshape(3, 3), f"intrinsics for camera {n!r}")  # as sent, in the error too
+                check_intrinsics(k.reshape(3, 3), f"intrinsics for camera {n!r}")  # as sent, in the error too
                 intrinsics = dict(intrinsics)
                 intrinsics[n] = scale_intrinsics(k.reshape(3, 3), im.shape[1] / w0, im.shape[0] / h0)
     return Observation(images, frame.state, intrinsics, seq=frame.seq, stamp_ns=frame.stamp_ns)
@@ -493,7 +499,7 @@ class OnnxPolicy:
         except (KeyError, TypeError, ValueError) as e:
             raise CheckpointError(f"{self.path}: bad default_intrinsics in nr3d.spec extra: {e}") from e
         for k in out.values():
-            _check_k(k, "default intrinsics")
+            check_intrinsics(k, "default intrinsics")
         return out
 
     # -- the Policy interface
@@ -565,7 +571,7 @@ class OnnxPolicy:
                 k = k.reshape(3, 3)
             if k.shape != (3, 3):
                 raise InputError(f"intrinsics for camera {name!r} must be 3x3, got shape {k.shape}")
-            _check_k(k, f"intrinsics for camera {name!r}")
+            check_intrinsics(k, f"intrinsics for camera {name!r}")
             return scale_intrinsics(k, w / w0, h / h0)  # K was for the image as sent (h0 x w0)
         if self._default_k is not None:
             return self._default_k[name]
@@ -639,20 +645,3 @@ def check_cameras(given: Iterable[str], expected: Sequence[str]) -> None:
         raise InputError(
             f"cameras do not match the policy: missing {missing}, unknown {unknown}; expected {list(expected)}"
         )
-
-
-def _check_k(k: np.ndarray, what: str) -> None:
-    with np.errstate(over="ignore"):
-        finite32 = np.all(np.isfinite(np.asarray(k, dtype=np.float64).astype(np.float32)))
-    if not finite32:
-        raise InputError(
-            f"{what} contain NaN or infinite values, or numbers beyond float32's range: {np.asarray(k).tolist()}"
-        )
-    fx, fy = float(k[0, 0]), float(k[1, 1])
-    if not (fx > 0 and fy > 0):
-        raise InputError(f"{what}: focal lengths must be positive, got fx={fx}, fy={fy}")
-    if (
-        not math.isclose(float(k[2, 2]), 1.0, abs_tol=1e-6)
-        or abs(float(k[2, 0])) + abs(float(k[2, 1])) > 1e-6
-    ):
-        raise InputError(f"{what}: last row must be [0, 0, 1], got {np.asarray(k)[2].tolist()}")

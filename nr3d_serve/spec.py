@@ -13,7 +13,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from nr3d_serve.errors import ConfigError
+from nr3d_serve.errors import ConfigError, InputError
 
 ActionKind = Literal["continuous", "quaternion", "binary"]
 ACTION_KINDS: tuple[str, ...] = ("continuous", "quaternion", "binary")
@@ -166,6 +166,24 @@ def intrinsics_from_fov(height: int, width: int, fovy_deg: float) -> np.ndarray:
         raise ConfigError(f"field of view must be in (0, 180) degrees, got {fovy_deg}")
     f = height / (2.0 * math.tan(math.radians(fovy_deg) / 2.0))
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float32)
+
+
+def check_intrinsics(k: np.ndarray, what: str) -> None:
+    """InputError unless ``k`` (3x3) is finite in float32, has positive focal lengths and the last row [0, 0, 1]."""
+    with np.errstate(over="ignore"):
+        finite32 = np.all(np.isfinite(np.asarray(k, dtype=np.float64).astype(np.float32)))
+    if not finite32:
+        raise InputError(
+            f"{what} contain NaN or infinite values, or numbers beyond float32's range: {np.asarray(k).tolist()}"
+        )
+    fx, fy = float(k[0, 0]), float(k[1, 1])
+    if not (fx > 0 and fy > 0):
+        raise InputError(f"{what}: focal lengths must be positive, got fx={fx}, fy={fy}")
+    if (
+        not math.isclose(float(k[2, 2]), 1.0, abs_tol=1e-6)
+        or abs(float(k[2, 0])) + abs(float(k[2, 1])) > 1e-6
+    ):
+        raise InputError(f"{what}: last row must be [0, 0, 1], got {np.asarray(k)[2].tolist()}")
 
 
 def scale_intrinsics(k: np.ndarray, sx: float, sy: float) -> np.ndarray:

@@ -662,7 +662,7 @@ def test_load_pretrained_takes_a_real_r3m_file_with_its_language_head(tmp_path) 
 
 
 def test_torch_policy_refuses_non_positive_focal_lengths() -> None:
-    # the ONNX runtime refuses fx, fy <= 0 (nr3d_serve.runtime._check_k); the torch path returned NaN actions
+    # both paths refuse fx, fy <= 0 through nr3d_serve.spec.check_intrinsics; the torch path returned NaN actions
     tp = TorchPolicy(build_policy(small_cfg("act")))
     obs = Observation(
         images={c: np.full((H, W, 3), 128, np.uint8) for c in tp.policy.cfg.cameras},

@@ -135,8 +135,9 @@ def load_pretrained(model: nn.Module, path: str | Path) -> list[str]:
 
     Skipped, and returned by name: the classifier ``fc.*``, R3M's language head (``lang_enc.*``, ``lang_rew.*``)
     and a norm layer's running statistics where the model's norm keeps none (GroupNorm models).
-    ``num_batches_tracked`` may be absent (older torchvision files): BatchNorm then keeps its own counter. Any other key the model lacks (a deeper ResNet's extra blocks, another
-    network), a missing weight or a mis-shaped one raises CheckpointError naming the file and the keys.
+    ``num_batches_tracked`` may be absent (older torchvision files): BatchNorm then keeps its own counter. Any
+    other key the model lacks (a deeper ResNet's extra blocks, another network), a missing weight or a
+    mis-shaped one raises CheckpointError naming the file and the keys.
     """
     path = Path(path)
     where = f"pretrained weights {str(path)!r}"

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from nr3d_serve.errors import InputError
-from nr3d_serve.spec import ActionChunk, Observation, intrinsics_from_fov, scale_intrinsics
+from nr3d_serve.spec import ActionChunk, Observation, check_intrinsics, intrinsics_from_fov, scale_intrinsics
 
 from .policy import Nr3dPolicy
 
@@ -48,13 +48,9 @@ class TorchPolicy:
             # implicit-mode models ignore intrinsics; explicit ones fall back to the configured field of view
             k = intrinsics_from_fov(img.shape[0], img.shape[1], cfg.implicit_fov_deg)
         k = np.asarray(k, dtype=np.float32)
-        if k.shape != (3, 3) or not np.isfinite(k).all():
-            raise InputError(f"camera {name!r}: intrinsics must be a finite 3x3 matrix, got shape {k.shape}")
-        # refused as the service refuses them: X = d (u - cx) / fx would be inf or NaN
-        if not (k[0, 0] > 0 and k[1, 1] > 0):
-            raise InputError(
-                f"camera {name!r}: focal lengths must be positive, got fx={float(k[0, 0])}, fy={float(k[1, 1])}"
-            )
+        if k.shape != (3, 3):
+            raise InputError(f"camera {name!r}: intrinsics must be a 3x3 matrix, got shape {k.shape}")
+        check_intrinsics(k, f"intrinsics for camera {name!r}")  # as the service checks them
         if img.shape[:2] != (h, w):
             k = scale_intrinsics(k, w / img.shape[1], h / img.shape[0])
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
