@@ -23,6 +23,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=600)
     args = ap.parse_args()
+    if args.ticks < 32:  # the tracking error is taken after the first second (tick 31 on)
+        ap.error(f"--ticks must be at least 32, got {args.ticks}")
     t = [0.0]
     buses = [can.Bus(interface="virtual", channel="bench", ignore_config=True) for _ in range(2)]
     bank = SimMotorBank(buses[0], koch_sim_motor_configs(), clock=lambda: t[0])

@@ -98,6 +98,14 @@ def main(argv: list[str] | None = None) -> int:
         help="onnxruntime threads sleep when idle (pair with OMP_WAIT_POLICY=PASSIVE for torch) on a shared CPU",
     )
     args = p.parse_args(argv)
+    if args.runs < 1 or args.calib_samples < 1:
+        p.error(f"--runs and --calib-samples must be at least 1, got {args.runs} and {args.calib_samples}")
+    if args.study_only is not None:
+        if not args.int8_study:
+            p.error("--study-only needs --int8-study")
+        unknown = set(args.study_only.split(",")) - {r.name for r in STUDY}
+        if unknown:
+            p.error(f"--study-only: no such recipe {sorted(unknown)}; known: {[r.name for r in STUDY]}")
 
     from nr3d_export.checkpoint import save_checkpoint
     from nr3d_export.config import get_config

@@ -84,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
             env={"NR3D_MAX_FRAME_AGE_MS": "0", **env, "PYTHONPATH": path},
             threads=args.threads,
             log_level="info",  # uvicorn's default, as `uvicorn nr3d_serve.app:app` runs
-            uvicorn_args=uv_args,
+            # uvicorn puts --app-dir (default: the current directory) first on sys.path, ahead of PYTHONPATH:
+            # without this, run from a checkout, both variants would import that checkout's nr3d_serve
+            uvicorn_args=[*uv_args, "--app-dir", str(tree)],
         )
     blocks: dict[str, dict[str, list[float]]] = {n: {"zenoh": [], "http": []} for n in services}
     sessions = []

@@ -266,6 +266,11 @@ def main(argv: list[str] | None = None) -> int:
         " robot's sequential fps, one run each (comma-separated; 'none' skips)",
     )
     args = ap.parse_args(argv)
+    for flag, value in (("--n", args.n), ("--robots", args.robots), ("--replicas", args.replicas)):
+        if value < 1:
+            ap.error(f"{flag} must be at least 1, got {value}")
+    if not args.seconds > 0:
+        ap.error(f"--seconds must be positive, got {args.seconds}")
 
     tmp = Path(tempfile.mkdtemp(prefix="nr3d-bench-"))
     if args.model is not None:

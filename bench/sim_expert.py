@@ -72,9 +72,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--drive", choices=("can", "pd"), default="can")
     p.add_argument("--split", choices=("train", "eval"), default="train")
-    p.add_argument("--sizes", default="64x80,96x128,240x320")
+    p.add_argument(
+        "--sizes", type=lambda t: [parse_image_size(s) for s in t.split(",")], default="64x80,96x128,240x320"
+    )
     a = p.parse_args(argv)
-    sizes = [parse_image_size(s) for s in a.sizes.split(",")]
+    if a.episodes < 1:
+        p.error(f"--episodes must be at least 1, got {a.episodes}")
+    sizes = a.sizes
     result = {
         "bench": "sim_expert",
         "drive": a.drive,

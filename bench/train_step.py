@@ -103,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one config in this process
     args = ap.parse_args(argv)
+    for flag, value in (("--batch-size", args.batch_size), ("--steps", args.steps)):
+        if value is not None and value < 1:  # 0 would silently fall back to the per-config default
+            ap.error(f"{flag} must be at least 1, got {value}")
+    if args.warmup < 0 or args.threads < 1:
+        ap.error(f"--warmup must be >= 0 and --threads >= 1, got {args.warmup} and {args.threads}")
     if args.one:
         bs = args.batch_size or DEFAULT_BATCH.get(args.one, 4)
         steps = args.steps or DEFAULT_STEPS.get(args.one, 5)

@@ -41,3 +41,18 @@ def test_ab_refuses_a_variant_it_cannot_read(models: dict[str, Path], tmp_path: 
     ):
         r = run_ab("--model", str(models["act"]), "--b", bad)
         assert r.returncode != 0 and says in r.stderr, (bad, r.stderr[-500:])
+
+
+def test_a_tree_variant_runs_that_tree_s_code(models: dict[str, Path], tmp_path: Path) -> None:
+    """Run from the checkout, a ``tree:`` service must import the tree's nr3d_serve, not the checkout's (uvicorn
+    puts its --app-dir, the current directory by default, ahead of PYTHONPATH): a tree whose app cannot even be
+    imported must fail to start."""
+    import shutil
+
+    tree = tmp_path / "broken"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "nr3d_serve", tree / "nr3d_serve")
+    app = tree / "nr3d_serve" / "app.py"
+    app.write_text("this tree is broken on purpose\n" + app.read_text())
+    r = run_ab("--model", str(models["act"]), "--a", f"tree:{tree}", "--blocks", "1", "--per-block", "5")
+    assert r.returncode != 0, "service A started from the checkout's code, not the tree's"
+    assert "broken on purpose" in r.stderr, r.stderr[-1000:]  # it failed on the tree's app, not elsewhere
