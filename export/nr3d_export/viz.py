@@ -422,6 +422,13 @@ def file_frame(
         raise InputError(f"cannot decode the image file {image!r} (expected PNG/JPEG)")
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     try:
+        with open(depth, "rb") as f:
+            magic = f.read(6)
+        if magic != b"\x93NUMPY":  # a PNG/TIFF depth image, an .npz archive, a pickle, text...
+            raise InputError(
+                f"the depth file {depth!r} is not a .npy array; expected one (H, W) array of depth in metres"
+                " saved with np.save (a 16-bit PNG in millimetres: np.save(path, png / 1000.0))"
+            )
         z = np.load(depth, allow_pickle=False)
     except (ValueError, OSError) as e:
         raise InputError(f"cannot read the depth file {depth!r} as a .npy array: {e}") from e

@@ -298,3 +298,23 @@ def test_unusable_out_is_a_clear_error_and_a_failed_write_leaves_no_half_result(
     assert viz.main([*args, "--out", str(out)]) == 2
     assert "cannot write the results" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+
+
+def test_a_depth_file_that_is_no_npy_array_is_a_clear_error(tmp_path, capsys) -> None:
+    rgb, depth, _ = _scene()
+    cv2.imwrite(str(tmp_path / "im.png"), rgb)
+    np.savez(tmp_path / "d.npz", depth=depth)  # np.load gives an NpzFile, not an array
+    cv2.imwrite(str(tmp_path / "mm.png"), (depth * 1000).astype(np.uint16))  # 16-bit depth PNG in mm
+    for bad in ("d.npz", "mm.png"):
+        args = [
+            "--image",
+            str(tmp_path / "im.png"),
+            "--depth",
+            str(tmp_path / bad),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+        assert viz.main(args) == 2
+        err = capsys.readouterr().err
+        assert "InputError" in err and "not a .npy array" in err and "pickle" not in err
+    assert not (tmp_path / "o").exists()
