@@ -195,12 +195,19 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, capsys, extra, 
     assert not out.exists()
 
 
-def test_depth_file_of_the_wrong_shape_is_refused(tmp_path, capsys) -> None:
+def test_depth_file_of_the_wrong_shape_or_format_is_refused(tmp_path, capsys) -> None:
     rgb, depth, _ = _scene()
     cv2.imwrite(str(tmp_path / "im.png"), rgb)
     np.save(tmp_path / "d.npy", depth[:, :-1])
     np.save(tmp_path / "s.npy", np.array(["a"] * depth.size).reshape(depth.shape))
-    for bad, needle in (("d.npy", "(48, 63)"), ("s.npy", "expected depth in metres")):
+    np.savez(tmp_path / "d.npz", depth=depth)  # np.load gives an NpzFile, not an array
+    cv2.imwrite(str(tmp_path / "mm.png"), (depth * 1000).astype(np.uint16))  # 16-bit depth PNG in mm
+    for bad, needle in (
+        ("d.npy", "(48, 63)"),
+        ("s.npy", "expected depth in metres"),
+        ("d.npz", "not a .npy array"),
+        ("mm.png", "not a .npy array"),
+    ):
         args = [
             "--image",
             str(tmp_path / "im.png"),
@@ -211,7 +218,7 @@ def test_depth_file_of_the_wrong_shape_is_refused(tmp_path, capsys) -> None:
         ]
         assert viz.main(args) == 2
         err = capsys.readouterr().err
-        assert "InputError" in err and needle in err
+        assert "InputError" in err and needle in err and "pickle" not in err
     assert not (tmp_path / "o").exists()
     with pytest.raises(InputError, match="0 < depth"):
         viz.build_clouds(rgb, np.full(depth.shape, 80.0), intrinsics_from_fov(48, 64, 45.0), depth)
@@ -298,23 +305,3 @@ def test_unusable_out_is_a_clear_error_and_a_failed_write_leaves_no_half_result(
     assert viz.main([*args, "--out", str(out)]) == 2
     assert "cannot write the results" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
-
-
-def test_a_depth_file_that_is_no_npy_array_is_a_clear_error(tmp_path, capsys) -> None:
-    rgb, depth, _ = _scene()
-    cv2.imwrite(str(tmp_path / "im.png"), rgb)
-    np.savez(tmp_path / "d.npz", depth=depth)  # np.load gives an NpzFile, not an array
-    cv2.imwrite(str(tmp_path / "mm.png"), (depth * 1000).astype(np.uint16))  # 16-bit depth PNG in mm
-    for bad in ("d.npz", "mm.png"):
-        args = [
-            "--image",
-            str(tmp_path / "im.png"),
-            "--depth",
-            str(tmp_path / bad),
-            "--out",
-            str(tmp_path / "o"),
-        ]
-        assert viz.main(args) == 2
-        err = capsys.readouterr().err
-        assert "InputError" in err and "not a .npy array" in err and "pickle" not in err
-    assert not (tmp_path / "o").exists()
