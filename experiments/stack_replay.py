@@ -75,11 +75,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give MODEL RECORD pairs")
     out: dict[str, Any] = {}
     for model, rec in zip(args.pairs[::2], args.pairs[1::2], strict=True):
-        out[rel(Path(model))] = {
-            "record": rel(Path(rec)),
-            **replay(Path(model), json.loads(Path(rec).read_text())),
-        }
-        print(f"{model}: {json.dumps(out[rel(Path(model))])}", file=sys.stderr, flush=True)
+        key = rel(Path(model))
+        out[key] = {"record": rel(Path(rec)), **replay(Path(model), json.loads(Path(rec).read_text()))}
+        print(f"{model}: {json.dumps(out[key])}", file=sys.stderr, flush=True)
     text = json.dumps(out, indent=1)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

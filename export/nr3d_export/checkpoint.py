@@ -34,6 +34,11 @@ class LoadedCheckpoint:
     path: Path | None = None
 
 
+def nonfinite_weights(module: torch.nn.Module) -> list[str]:
+    """Names of ``module``'s floating-point tensors (parameters and buffers) holding NaN or infinite values."""
+    return [k for k, v in module.state_dict().items() if v.is_floating_point() and not v.isfinite().all()]
+
+
 def save_checkpoint(
     path: str | os.PathLike[str],
     policy: Nr3dPolicy,

@@ -552,7 +552,7 @@ def export_checkpoint(
     log: Callable[..., object] = print,
 ) -> ExportResult:
     """Load ``ckpt_path`` (a checkpoint from nr3d-train), export it to ``out_path`` (default: beside it, .onnx)."""
-    from .checkpoint import load_checkpoint
+    from .checkpoint import load_checkpoint, nonfinite_weights
     from .config import config_to_dict
 
     ckpt_path = Path(ckpt_path)
@@ -564,9 +564,7 @@ def export_checkpoint(
     _check_targets(out, options or ExportOptions(), keep=(ckpt_path,))
     _check_not_onnx(ckpt_path)
     loaded = load_checkpoint(ckpt_path)
-    nonfinite = [
-        k for k, v in loaded.policy.state_dict().items() if v.is_floating_point() and not v.isfinite().all()
-    ]
+    nonfinite = nonfinite_weights(loaded.policy)
     if nonfinite:
         raise CheckpointError(
             f"checkpoint {str(ckpt_path)!r} holds NaN or infinite weights in {len(nonfinite)} tensors"

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from nr3d_export.checkpoint import load_checkpoint, save_checkpoint
+from nr3d_export.checkpoint import load_checkpoint, nonfinite_weights, save_checkpoint
 from nr3d_export.config import Nr3dConfig, apply_overrides, get_config, resolve_intrinsics_mode
 from nr3d_export.data.lerobot import LeRobotDataset
 from nr3d_export.data.stats import compute_stats
@@ -579,7 +579,7 @@ def train(
             return
         # a finite loss can still give non-finite gradients (and Adam then NaN weights): never overwrite the
         # last good checkpoint with them
-        bad = [k for k, v in policy.state_dict().items() if v.is_floating_point() and not v.isfinite().all()]
+        bad = nonfinite_weights(policy)
         if bad:
             raise TrainingDiverged(
                 f"weights became NaN or infinite by step {at} ({bad[:3]}); {last_good_text()}."
