@@ -858,6 +858,7 @@ def longer_section(
         )
     lines += int8_lines(results2, tasks)
     lines += variant_lines({longer: results2, **seeded})
+    lines += one_camera_lines({longer: results2, **seeded})
     entries = Log(longer).entries
     out = [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
     for tree in longer_seeds:
@@ -950,6 +951,35 @@ def summed_split(splits: Sequence[tuple[int, int, float]]) -> tuple[int, int, fl
         return None
     n10, n01 = sum(m[0] for m in splits), sum(m[1] for m in splits)
     return n10, n01, mcnemar_p(n10, n01)
+
+
+def one_camera_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> list[str]:
+    """The one-camera pair (fused and 2D-only, front camera alone) of every tree that trained both for a task,
+    with their paired split on the same eval layouts; nothing where no tree did."""
+    rows = []
+    for t in TASKS:
+        for tree, res in trees.items():
+            a, b = res.get((t, ONE_CAMERA[0])), res.get((t, ONE_CAMERA[1]))
+            if a is None or b is None:
+                continue
+            vls = " / ".join(f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in ONE_CAMERA))
+            rows.append(
+                f"| {t} | {train_seed(tree, t)} | {trained_steps(tree, t, ONE_CAMERA[0]) or '?'} | {fmt(a)} |"
+                f" {fmt(b)} | {a['success_rate'] - b['success_rate']:+.2f} |"
+                f" {split_cell(exact_mcnemar(a, b)) or '–'} | {vls} |"
+            )
+    if not rows:
+        return []
+    return [
+        "",
+        'One camera (the front one alone, `cameras=["front"]`, of the same two-camera recordings), trained as',
+        "long; paired: the layouts only the fused policy solved / only the 2D-only one, exact McNemar p:",
+        "",
+        "| task | training seed | steps | NoReal3D, front only | 2D only, front only | fused − 2D | paired"
+        " | validation loss fused / 2D |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 def split_cell(m: tuple[int, int, float] | None) -> str:

@@ -204,6 +204,28 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
 
 
+def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_same_layouts(pc, tmp_path):
+    tree = tmp_path / "claim_long"
+    for variant in ("fused", "fused_front", "2d_front"):
+        cfg = pc.variant_config("place_in_bin", pc.VARIANTS[variant], pc.Recipe(steps=40, seed=0))
+        pc.write_json(tree / "configs" / f"place_in_bin_{variant}.json", cfg)
+    pc.write_json(
+        tree / "losses" / "place_in_bin_fused_front.json", {"step": 40, "validation": 0.05, "train": 0.1}
+    )
+    results = {
+        ("place_in_bin", "fused_front"): res([True, True, True, False, False]),
+        ("place_in_bin", "2d_front"): res([False, False, True, True, False]),
+        ("stack_cube", "fused_front"): res([True]),  # no 2D-only partner: no row
+    }
+    text = "\n".join(pc.one_camera_lines({tree: results}))
+    # 2 layouts only fused, 1 only 2D-only: exact p = 2 (1 + 3) / 2^3 = 1
+    row = next(x for x in text.splitlines() if x.startswith("| place_in_bin |"))
+    assert row.startswith("| place_in_bin | 0 | 40 | **0.60** (3/5;") and "| **0.40** (2/5;" in row
+    assert row.endswith("| +0.20 | 2 / 1 (p ≈ 1) | 0.0500 / – |")
+    assert "stack_cube" not in text
+    assert pc.one_camera_lines({tree: {k: v for k, v in results.items() if k[1] != "2d_front"}}) == []
+
+
 def test_pooled_seeds_sum_their_paired_splits_and_name_the_seeds_that_have_episode_rows(pc):
     seed0 = (0, res([True, True, True, False]), res([True, False, False, False]))  # 2 only fused, 0 only 2D
     seed1 = (1, res([False, True, False, False]), res([True, False, True, False]))  # 1 / 2
