@@ -256,14 +256,68 @@ def test_a_motor_that_stops_answering_mid_run_stops_the_arm(arm):
     assert [s for n, s in zip(NAMES, _statuses(arm), strict=True) if n != "wrist_roll"] == [0] * 5
 
 
-def test_a_runaway_joint_speed_trips_the_stop(arm):
+@pytest.mark.parametrize("speed", [15.0, -15.0])  # the trip is on |speed|: a joint runs away either way
+def test_a_runaway_joint_speed_trips_the_stop(arm, speed):
     arm.bridge.start()
     arm.cycle(2)
-    arm.qd[3] = 15.0  # e.g. a gearbox slipping: the encoder reports 15 rad/s on wrist_flex
+    arm.qd[3] = speed  # e.g. a gearbox slipping: the encoder reports 15 rad/s on wrist_flex
     arm.bank.update_measurement(arm.q, arm.qd, np.zeros(6))
-    with pytest.raises(MotorError, match=r"'wrist_flex' moves at 15\.0\d rad/s > trip_velocity=10\.0"):
+    with pytest.raises(
+        MotorError, match=rf"'wrist_flex' moves at {speed:.0f}\.0\d rad/s > trip_velocity=10\.0"
+    ):
         arm.bridge.tick()
     assert arm.bridge.mode == "fault" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+
+
+def test_a_motor_that_drops_to_disabled_while_commanded_stops_the_arm(arm: Arm) -> None:
+    """A motor that resets (a brown-out) or that another tool on the bus disables answers 'disabled', no fault
+    code: it hangs limp while the others push on, so the whole arm stops."""
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.1)
+    arm.cycle(2)
+    arm.sniffer.send(can.Message(arbitration_id=3, data=mit.DISABLE, is_extended_id=False))  # elbow_flex
+    with pytest.raises(MotorError, match=r"'elbow_flex' reports disabled while commanded"):
+        arm.cycle()
+    assert arm.bridge.mode == "fault" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+
+
+def test_hold_drops_the_target_and_holds_where_the_arm_is(arm: Arm) -> None:
+    """Robot.hold() when the executor has no fresh action: the arm stops where it is, it does not go on
+    toward the last target while that target is still young."""
+    arm.bridge.start()
+    goal = Q0 + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(3):
+        arm.bridge.set_target(goal, stamp_s=arm.t)
+        arm.cycle()
+    arm.bridge.hold()
+    held = arm.bridge.state.positions
+    st = arm.cycle(10)  # 0.34 s: the last target would still be fresh (watchdog_hold_s = 0.5)
+    assert st.mode == "holding"
+    np.testing.assert_allclose(st.commanded, held, atol=1e-9)
+    assert arm.q[0] < goal[0] - 0.2
+
+
+def test_a_target_stamped_in_the_future_ages_from_now_not_from_its_stamp(arm: Arm) -> None:
+    """A sender whose clock runs ahead: its target counts as taken now, so the watchdog holds watchdog_hold_s
+    after it stops, not 10 s later, and the next, correctly stamped target is not refused as out of order."""
+    arm.bridge.start()
+    assert arm.bridge.set_target(Q0 + 0.05, stamp_s=arm.t + 10.0) is True
+    st = arm.cycle(20)  # 0.68 s > watchdog_hold_s = 0.5
+    assert st.mode == "holding"
+    assert arm.bridge.set_target(Q0 + 0.1, stamp_s=arm.t) is True
+    assert arm.cycle().mode == "tracking"
+
+
+def test_a_clock_that_steps_back_moves_nothing(arm: Arm) -> None:
+    """tick(now_s) earlier than the last tick (a wall clock stepped back): dt < 0 is no time, not a step."""
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.05)
+    arm.cycle(10)  # settled on the target
+    before = arm.bridge.state.commanded
+    arm.bridge.set_target(Q0 + 0.5)
+    st = arm.bridge.tick(now_s=arm.t - 0.05)
+    np.testing.assert_allclose(st.commanded, before, atol=1e-9)
+    assert arm.bank.last_command("shoulder_pan").p == pytest.approx(before[0], abs=1e-3)
 
 
 def test_a_can_bus_error_stops_the_arm_and_reports(arm):
@@ -745,6 +799,27 @@ def test_rearming_after_the_watchdog_runs_the_start_checks(arm):
     assert st.mode == "fault" and "re-arm" in st.status_word and "shoulder_lift" in st.status_word
     assert _statuses(arm) == [mit.STATUS_DISABLED] * 6
     assert arm.bridge.set_target(Q0) is False  # latched until reset()
+
+
+def test_after_a_watchdog_disable_the_old_target_never_re_enables_the_motors(arm: Arm) -> None:
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.1)
+    arm.cycle(3)
+    arm.cycle(160)  # no new target past watchdog_disable_s: released
+    assert arm.bridge.mode == "disabled"
+    enables = [arm.bank.frame_counts(n)["enable"] for n in NAMES]
+    st = arm.cycle(10)  # the last target the bridge got is long stale: only a fresh one re-arms
+    assert st.mode == "disabled" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+    assert [arm.bank.frame_counts(n)["enable"] for n in NAMES] == enables
+
+
+def test_close_releases_every_motor(arm: Arm) -> None:
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.05)
+    arm.cycle(3)
+    arm.bridge.close()
+    assert arm.bridge.mode == "closed" and _statuses(arm) == [mit.STATUS_DISABLED] * 6
+    assert all(arm.bank.last_command(n).kp == 0.0 and arm.bank.last_command(n).kd == 0.0 for n in NAMES)
 
 
 def test_a_bus_that_stays_down_is_one_fault_not_one_per_tick(arm):

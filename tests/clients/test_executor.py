@@ -347,6 +347,20 @@ def test_a_late_tick_does_not_run_a_prediction_that_went_stale_meanwhile():
     assert late.action is None and len(sent) == 3
 
 
+def test_a_plan_made_before_a_pause_is_dropped_when_the_ticker_starts_again():
+    """step() for a few ticks, a 0.4 s pause, then run(): the old chunk's steps were meant for instants 0.4 s
+    ago. Still younger than max_frame_age_s, they would run 0.4 s behind the arm; the ticker drops them and
+    runs only chunks computed after it started."""
+    clock, sent = Clock(), []
+    ex = make_executor(TaggedPolicy(make_spec(chunk=30)), clock, sent, merge="latest")
+    assert [r.action is not None for r in tick(ex, clock, 3)] == [False, True, True]  # chunk 0 runs
+    clock.t += 400_000_000
+    ex.run(duration_s=0.1)
+    ex.stop()
+    resumed = [r.action.tolist() for r in ex.records[3:] if r.action is not None]
+    assert all(a[0] >= 1 for a in resumed), resumed
+
+
 def test_a_policy_at_another_rate_is_resampled_to_the_control_ticks():
     clock, sent = Clock(), []
     spec = make_spec(chunk=4, fps=10.0)  # one step per 100 ms, the executor ticks every 33 ms

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from nr3d_clients.motors import mit
-from nr3d_clients.motors.base import PROTOCOLS, MotorBus, MotorSpec, get_protocol
+from nr3d_clients.motors.base import PROTOCOLS, MotorBus, MotorFeedback, MotorSpec, get_protocol
 
 from nr3d_serve.errors import ConfigError, ProtocolError, SafetyError
 
@@ -186,6 +186,39 @@ def test_motor_bus_routes_replies_by_master_id_and_damiao_id_nibble():
         assert fb["b"].status == mit.STATUS_ENABLED and fb["b"].position == pytest.approx(1.0, abs=1e-3)
         assert fb["c"].status is None and fb["c"].position == pytest.approx(-12.5)
         assert mb.bad_replies == 1 and "at least 6 bytes" in mb.last_bad_reply
+
+
+def test_collect_keeps_each_motors_newest_reply_not_an_older_one_queued_before_it():
+    with _bus_pair("mit-newest") as (host, motor_side):
+        mb = MotorBus(host, [MotorSpec("a", 1, 0x11)])
+        for p in (0.5, 1.0):  # a late reply to the last cycle's command, then this cycle's
+            reply = mit.pack_damiao_reply(mit.MotorReply(1, mit.STATUS_ENABLED, p, 0.0, 0.0), LIM)
+            motor_side.send(can.Message(arbitration_id=0x11, data=reply, is_extended_id=False))
+        assert mb.collect(["a"], 1.0)["a"].position == pytest.approx(1.0, abs=1e-3)
+
+
+def test_extended_error_and_remote_frames_on_a_reply_id_are_never_read_as_motor_state():
+    # e.g. another device on the bus using 29-bit ids: 0x11 extended is not the motor's 11-bit reply id 0x11
+    junk = mit.pack_damiao_reply(mit.MotorReply(1, mit.STATUS_ENABLED, 12.0, 25.0, 9.0), LIM)
+    frames = [
+        can.Message(arbitration_id=0x11, data=junk, is_extended_id=True),
+        can.Message(arbitration_id=0x11, data=junk, is_extended_id=False, is_error_frame=True),
+        can.Message(arbitration_id=0x11, dlc=8, is_extended_id=False, is_remote_frame=True),
+    ]
+    with _bus_pair("mit-foreign") as (host, motor_side):
+        mb = MotorBus(host, [MotorSpec("a", 1, 0x11)])
+        for frame in frames:
+            motor_side.send(frame)
+            assert mb.collect(["a"], 0.05) == {}, frame
+        assert mb.bad_replies == 0
+
+
+def test_every_damiao_error_status_is_a_fault_and_enabled_or_disabled_is_not():
+    # Damiao's status nibble: 8 over-voltage .. E overload are latched errors (docs/bridge.md)
+    assert {0x8, 0x9, 0xA, 0xB, 0xC, 0xD, 0xE} == mit.FAULT_CODES
+    for code in range(16):
+        fb = MotorFeedback("a", code, 0.0, 0.0, 0.0, None, None, 0.0)
+        assert fb.fault == (code in mit.FAULT_CODES)
 
 
 @settings(max_examples=300, deadline=None)

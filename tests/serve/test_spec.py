@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nr3d_serve.errors import ConfigError
+from nr3d_serve.errors import ConfigError, InputError
 from nr3d_serve.spec import (
     CameraSpec,
     PolicySpec,
+    check_intrinsics,
     crop_intrinsics,
     intrinsics_from_fov,
     scale_intrinsics,
@@ -45,10 +46,13 @@ def test_spec_json_round_trip_keeps_every_field() -> None:
         ({"cameras": ()}, "at least one camera"),
         ({"cameras": (CameraSpec("a", 8, 8), CameraSpec("a", 8, 8))}, "unique"),
         ({"cameras": (CameraSpec("a", 0, 8),)}, "non-positive size"),
+        ({"cameras": (CameraSpec("a", 8, 0),)}, "non-positive size"),
         ({"action_kinds": ("continuous",) * 5}, "one kind per action dimension"),
+        ({"action_names": (), "action_kinds": ()}, "one kind per action dimension"),
         ({"action_kinds": ("continuous",) * 5 + ("angle",)}, "'angle'"),
         ({"chunk_size": 0}, "chunk_size"),
         ({"fps": float("nan")}, "fps"),
+        ({"fps": float("inf")}, "fps"),
         ({"head": "mlp"}, "'mlp'"),
         # a multipart /v1/act could not carry a camera called like one of its other parts
         ({"cameras": (CameraSpec("state", 8, 8),)}, "camera name 'state' is reserved"),
@@ -83,6 +87,28 @@ def test_intrinsics_from_fov_matches_the_pinhole_formula() -> None:
 
 def _ray(k: np.ndarray, u: float, v: float) -> np.ndarray:
     return np.linalg.solve(k.astype(np.float64), np.array([u, v, 1.0]))
+
+
+@pytest.mark.parametrize(
+    ("at", "value", "needle"),
+    [
+        ((0, 0), 0.0, "focal lengths must be positive"),
+        ((1, 1), -5.0, r"fy=-5\.0"),
+        ((2, 0), 0.5, "last row must be"),
+        ((2, 1), -0.5, "last row must be"),
+        ((2, 2), 2.0, "last row must be"),
+        ((0, 2), float("nan"), "NaN or infinite"),
+        ((1, 2), 1e39, "beyond float32's range"),
+    ],
+)
+def test_check_intrinsics_refuses_a_matrix_that_is_no_pinhole(
+    at: tuple[int, int], value: float, needle: str
+) -> None:
+    k = intrinsics_from_fov(96, 128, 60.0).astype(np.float64)
+    check_intrinsics(k, "intrinsics for camera 'front'")
+    k[at] = value
+    with pytest.raises(InputError, match=needle):
+        check_intrinsics(k, "intrinsics for camera 'front'")
 
 
 def test_a_pixels_ray_survives_resize_and_crop() -> None:
