@@ -1131,16 +1131,24 @@ def test_real_robot_maps_actions_and_state_by_joint_name(camera_video):
     bank.update_measurement(measured, np.zeros(6), np.zeros(6))
     cfg = koch_bridge_config(interface="virtual", channel=channel)
     acts = ("gripper.pos", *(f"{n}.pos" for n in NAMES[:5]))  # gripper first
-    state = NAMES[::-1]  # reversed
+    # rotated by one (not reversed: a reversal is its own inverse, so a state mapped the inverse way would pass)
+    state = (*NAMES[1:], NAMES[0])
     robot = RealRobot(spec(acts, state), [camera_video], cfg, fov_deg=50.0)
     try:
         robot.start()
-        np.testing.assert_allclose(robot.observe().state, measured[::-1], atol=1e-3)
+        np.testing.assert_allclose(robot.observe().state, np.roll(measured, -1), atol=1e-3)
         target = np.array([-0.7, 0.2, -0.1, 0.4, 0.5, 0.6])  # policy order: gripper, then the arm
         robot.send_target(target)
         robot.tick()
         # the gripper moves toward -0.7 from -0.6 and shoulder_pan toward 0.2 from 0.1: each by name
         assert bank.last_command("gripper").p < -0.6 and bank.last_command("shoulder_pan").p > 0.1
+        # a gap in the actions after a target: the bridge holds where the arm is, every gap, not only the first
+        for _ in range(2):
+            robot.hold()
+            assert robot.bridge.mode == "holding"
+            robot.send_target(target)
+            robot.tick()
+            assert robot.bridge.mode != "holding"
         # garbage from the policy side stops the arm: nothing would tick the bridge after a failed step
         with pytest.raises(SafetyError, match="expected 6 joint positions"):
             robot.send_target(np.zeros(7))

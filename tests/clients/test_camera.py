@@ -28,7 +28,14 @@ from nr3d_clients.camera import (
 from nr3d_serve import protocol
 from nr3d_serve.errors import ConfigError, TransportError
 from nr3d_serve.process import free_port
-from nr3d_serve.spec import KOCH_JOINTS, CameraSpec, Observation, PolicySpec, intrinsics_from_fov
+from nr3d_serve.spec import (
+    KOCH_JOINTS,
+    CameraSpec,
+    Observation,
+    PolicySpec,
+    intrinsics_from_fov,
+    scale_intrinsics,
+)
 from nr3d_serve.zenoh_config import build_zenoh_config, open_session
 
 H, W, N = 48, 64, 12
@@ -97,7 +104,7 @@ def test_missing_file_unopenable_stream_and_unknown_intrinsics_are_reported(vide
 
 def test_observation_resizes_to_the_policy_and_scales_intrinsics(video):
     spec = PolicySpec(
-        cameras=(CameraSpec("front", 24, 32), CameraSpec("side", 48, 64)),
+        cameras=(CameraSpec("front", 24, 32), CameraSpec("side", 24, 48)),
         state_names=("a",),
         action_names=("a",),
         action_kinds=("continuous",),
@@ -113,8 +120,11 @@ def test_observation_resizes_to_the_policy_and_scales_intrinsics(video):
         assert observe().seq == 2
     with pytest.raises(TransportError, match=r"camera 'front'.*is closed"):
         front.read()
-    assert obs.images["front"].shape == (24, 32, 3) and obs.images["side"].shape == (48, 64, 3)
+    assert obs.images["front"].shape == (24, 32, 3) and obs.images["side"].shape == (24, 48, 3)
     np.testing.assert_allclose(obs.intrinsics["front"], intrinsics_from_fov(24, 32, 50.0), rtol=1e-6)
+    # 48x64 -> 24x48 scales x by 3/4 and y by 1/2: fx, cx with the width, fy, cy with the height
+    np.testing.assert_allclose(obs.intrinsics["side"], scale_intrinsics(k, 48 / 64, 24 / 48), rtol=1e-6)
+    assert obs.intrinsics["side"][0, 0] == pytest.approx(1.5 * obs.intrinsics["side"][1, 1], rel=1e-6)
     assert obs.stamp_ns <= t0 + 1e9 and obs.seq == 1
     # the frame message carries it all: JPEG per camera, state, intrinsics, stamp, seq
     msg = protocol.decode_frame(encode_observation(obs, "koch1"))
@@ -122,9 +132,19 @@ def test_observation_resizes_to_the_policy_and_scales_intrinsics(video):
     assert [im.camera for im in msg.images] == ["front", "side"]
     assert all(im.encoding == "jpeg" for im in msg.images)
     dec = cv2.imdecode(np.frombuffer(msg.images[1].data, np.uint8), cv2.IMREAD_COLOR)
-    assert dec.shape == (48, 64, 3) and abs(int(dec.mean()) - 7) <= 2
+    assert dec.shape == (24, 48, 3) and abs(int(dec.mean()) - 7) <= 2
     np.testing.assert_allclose(msg.intrinsics["front"], obs.intrinsics["front"])
     np.testing.assert_allclose(msg.state, [0.25])
+    # the observation is as old as its oldest image: the front camera's, captured before the side one rendered
+    between: list[int] = []
+
+    def first() -> np.ndarray:
+        between.append(time.time_ns())  # after the front capture stamp, before the side one
+        return np.zeros((24, 32, 3), np.uint8)
+
+    two = [RenderSource("front", first, k), RenderSource("side", lambda: np.zeros((24, 48, 3), np.uint8), k)]
+    obs = ObservationBuilder(spec, two, lambda: np.array([0.25]))()
+    assert obs.stamp_ns < between[0], "stamped with a newer image's capture time: ages would look younger"
 
 
 def _jpeg(i: int) -> bytes:
@@ -385,6 +405,20 @@ def test_arm_state_reaches_the_policy_in_its_own_joint_order_whatever_the_bridge
         _publish_state_until_received(pub, listener, old)
         with pytest.raises(TransportError, match=r"measured 2\.\d\d s ago by its stamp"):
             listener.positions()
+        # an e-stopped bridge: no point asking the policy for actions
+        stopped = protocol.JointsMessage(
+            "koch1", protocol.now_ns(), bridge_order, np.zeros(6), status="estop", seq=6
+        )
+        _publish_state_until_received(pub, listener, stopped)
+        with pytest.raises(TransportError, match="the bridge reports 'estop'"):
+            listener.positions()
+        # a bridge that went quiet: its last state grows stale (max_age_s 0.5) and is refused, not reused
+        fresh = protocol.JointsMessage("koch1", protocol.now_ns(), bridge_order, np.zeros(6), seq=7)
+        _publish_state_until_received(pub, listener, fresh)
+        assert listener.positions().shape == (6,)
+        time.sleep(0.7)
+        with pytest.raises(TransportError, match=r"arm state on nr3d/koch1/state is 0\.\d\d s old"):
+            listener.positions()
     finally:
         pub.undeclare()
         listener.close()
@@ -507,6 +541,9 @@ def test_stream_policy_never_takes_a_chunk_answering_another_frame_with_the_same
 
     def answer(sample) -> None:  # a service: echoes the frame's seq and capture stamp, as nr3d-serve does
         f = protocol.decode_frame(sample.payload.to_bytes())
+        if f.seq == 5:  # the previous run's answer to its frame 5 arrives first, while this one is awaited
+            pub.put(chunk_for(5, f.stamp_ns - 3_000_000_000, 0.0))
+            time.sleep(0.05)
         pub.put(chunk_for(f.seq, f.stamp_ns, 1.0))
 
     sub = service.declare_subscriber("nr3d/koch1/frame", answer)

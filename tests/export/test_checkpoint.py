@@ -82,6 +82,31 @@ def test_round_trip_gives_the_same_actions(name: str, tmp_path) -> None:
     torch.optim.AdamW(loaded.policy.parameters()).load_state_dict(loaded.optimizer_state)
 
 
+def test_a_save_that_fails_midway_keeps_the_previous_checkpoint(tmp_path) -> None:
+    """A trainer that crashes while saving (here: an ``extra`` torch cannot serialise) must not have destroyed
+    the last good checkpoint by writing over it in place, nor leave a temporary file behind."""
+    cfg = _cfg()
+    policy = build_policy(cfg.policy)
+    path = tmp_path / "ckpt.pt"
+    save_checkpoint(path, policy, cfg, step=1)
+    with pytest.raises(Exception, match=r"pickle|lambda"):
+        save_checkpoint(path, policy, cfg, step=2, extra={"callback": lambda: None})
+    assert load_checkpoint(path).step == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+
+
+def test_nonfinite_weights_names_nan_and_infinite_tensors() -> None:
+    from nr3d_export.checkpoint import nonfinite_weights
+
+    policy = build_policy(_cfg().policy)
+    assert nonfinite_weights(policy) == []
+    names = [k for k, v in policy.state_dict().items() if v.is_floating_point()]
+    with torch.no_grad():
+        policy.state_dict()[names[0]].view(-1)[0] = float("inf")  # a diverged step: inf before NaN
+        policy.state_dict()[names[-1]].view(-1)[-1] = float("-inf")
+    assert nonfinite_weights(policy) == [names[0], names[-1]]
+
+
 def test_save_refuses_a_mismatched_config(tmp_path) -> None:
     cfg = _cfg()
     policy = build_policy(cfg.policy)

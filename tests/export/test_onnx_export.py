@@ -542,6 +542,44 @@ def test_bad_inputs_exit_2_and_write_nothing(checkpoint: Path, tmp_path: Path, c
     assert not (tmp_path / "d.onnx").exists() and not list(tmp_path.glob(".d.onnx*"))
 
 
+def test_an_output_that_is_not_an_onnx_path_or_is_the_checkpoint_is_refused(
+    checkpoint: Path, tmp_path: Path, capsys
+) -> None:
+    """The export never overwrites its own input: a checkpoint named ``*.onnx`` exported beside itself (the
+    default -o) is refused, as is an output path that is not an ``.onnx`` file; nothing is written."""
+    d = tmp_path / "own"
+    d.mkdir()
+    named_onnx = d / "policy.onnx"
+    named_onnx.write_bytes(checkpoint.read_bytes())
+    for args, msg in (
+        ([str(named_onnx)], "is the checkpoint itself"),
+        ([str(named_onnx), "-o", str(named_onnx)], "is the checkpoint itself"),
+        ([str(checkpoint), "-o", str(d / "policy.pt")], "must end in .onnx"),
+    ):
+        assert main(args) == 2, args
+        assert msg in capsys.readouterr().err
+    assert named_onnx.read_bytes() == checkpoint.read_bytes()
+    assert [p.name for p in d.iterdir()] == ["policy.onnx"]
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"opset": 21}, "opset must be in 7..20"),
+        ({"opset": 6}, "opset must be in 7..20"),
+        ({"tol": 0.0}, "parity tolerance must be positive"),
+        ({"tol": float("nan")}, "parity tolerance must be positive"),
+        ({"int8": True}, "--int8 needs --calib"),
+        ({"threads": 0}, "threads must be a positive integer"),
+        ({"int8_ops": ()}, "--int8-ops must name one or more"),
+    ],
+)
+def test_export_options_are_refused_before_any_work(options: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        ExportOptions(**options)
+    assert ExportOptions(opset=20).opset == 20 and ExportOptions(opset=7).opset == 7  # the edges pass
+
+
 def test_cli_help_and_unknown_option(capsys) -> None:
     with pytest.raises(SystemExit) as e:
         main(["--help"])

@@ -265,6 +265,14 @@ def test_bad_input_corpus_is_refused_clearly_and_the_service_keeps_serving(
         ("application/octet-stream", b"\x00" * 40, 400, "bad magic"),
         ("application/octet-stream", b"NR3D\x01\x01\x00\x00\xff\xff\x00\x00{}", 400, "header length"),
         ("application/octet-stream", b"x" * (BODY_LIMIT + 1), 413, "exceeds the limit"),
+        ("application/octet-stream", b"x" * BODY_LIMIT, 400, "bad magic"),  # at the limit: read, then parsed
+        (  # one camera's image twice: refused, not one of them taken for that camera
+            "multipart/form-data; boundary=abc",
+            b'--abc\r\nContent-Disposition: form-data; name="front"\r\n\r\nx\r\n'
+            b'--abc\r\nContent-Disposition: form-data; name="front"\r\n\r\ny\r\n--abc--\r\n',
+            400,
+            "multipart part 'front' appears twice",
+        ),
         (
             "application/octet-stream",
             _frame_bytes(height="48px"),
@@ -283,13 +291,20 @@ def test_bad_input_corpus_is_refused_clearly_and_the_service_keeps_serving(
         "/v1/act", content=iter([b"y" * 50_000] * 5), headers={"Content-Type": "application/octet-stream"}
     )
     assert r.status_code == 413
+    r = client.post(  # exactly the limit, chunked: read whole (then refused as no frame)
+        "/v1/act", content=iter([b"y" * 50_000] * 4), headers={"Content-Type": "application/octet-stream"}
+    )
+    assert r.status_code == 400 and "bad magic" in r.json()["detail"], r.text
     stale = encode_frame(
         FrameMessage("r", 1, now_ns() - 10**10, [encode_image(rgb(0), c) for c in CAMS], np.zeros(6), None)
     )
     r = client.post("/v1/act", content=stale, headers={"Content-Type": "application/octet-stream"})
     assert r.status_code == 422 and r.json()["code"] == "stale"
+    ok_before = metric_value(server.metrics(), "nr3d_requests_total", transport="http", outcome="ok")
     r = client.post("/v1/act", **form(2))
     assert r.status_code == 200
+    ok_after = metric_value(server.metrics(), "nr3d_requests_total", transport="http", outcome="ok")
+    assert ok_after == ok_before + 1  # an answered request is counted as answered
     np.testing.assert_allclose(
         np.array(r.json()["actions"]), expected(2, models["trunk"]), rtol=1e-4, atol=1e-4
     )

@@ -150,6 +150,9 @@ GOOD_HEADER = {
             "height must be a non-negative integer",
         ),
         (_raw(dict(GOOD_HEADER, blobs=[{"offset": 0, "length": 99}]), b"abc"), "outside"),
+        (_raw(dict(GOOD_HEADER, blobs=[{"offset": -2, "length": 1}]), b"abc"), "outside"),  # not from the end
+        (_raw(dict(GOOD_HEADER, blobs=[{"offset": 2, "length": -1}]), b"abc"), "outside"),
+        (_raw_text('{"pad": "' + "x" * (1 << 20) + '"}'), "header length"),  # over MAX_HEADER_BYTES
         (_raw(dict(GOOD_HEADER, state=[float("nan")]), b"abc"), "NaN"),
         (_raw(dict(GOOD_HEADER, state="zero"), b"abc"), "list of numbers"),
         (_raw(dict(GOOD_HEADER, images=[]), b"abc"), "non-empty 'images'"),
@@ -185,6 +188,41 @@ def test_encoder_refuses_non_finite_state() -> None:
     f.state = np.array([np.inf], np.float32)
     with pytest.raises(ProtocolError, match="NaN or infinite"):
         encode_frame(f)
+    f = _frame()
+    f.intrinsics["front"][0, 2] = np.nan
+    with pytest.raises(ProtocolError, match=r"intrinsics\['front'\] contains NaN or infinite"):
+        encode_frame(f)
+
+
+def _actions_with(header: dict, payload: bytes) -> bytes:
+    good = {"seq": 1, "frame_stamp_ns": 2, "names": ["a", "b"], "shape": [1, 2], "dtype": "float32-le"}
+    return _raw({**good, **header, "blobs": [{"offset": 0, "length": len(payload)}]}, payload, kind=2)
+
+
+def _joints_with(**fields: object) -> bytes:
+    good = {"stamp_ns": 1, "names": ["a", "b"], "positions": [0.0, 1.0]}
+    return _raw({**good, **fields}, kind=4)
+
+
+@pytest.mark.parametrize(
+    ("decode", "buf", "match"),
+    [
+        # the robot executes what decode_actions returns: never a NaN or an infinity
+        (decode_actions, _actions_with({}, np.array([0.0, np.nan], "<f4").tobytes()), "NaN or infinite"),
+        (decode_actions, _actions_with({}, np.array([np.inf, 0.0], "<f4").tobytes()), "NaN or infinite"),
+        (decode_actions, _actions_with({"names": ["a"]}, bytes(8)), "must list 2 names"),
+        (decode_actions, _actions_with({"dtype": "float64"}, bytes(8)), "dtype 'float64' not supported"),
+        (decode_actions, _actions_with({"shape": [2, 0]}, bytes(0)), "positive integers"),
+        # each joint one position: a short list would shift every joint after the gap
+        (decode_joints, _joints_with(positions=[0.0]), "positions must have 2 numbers, got 1"),
+        (decode_joints, _joints_with(velocities=[0.0, 1.0, 2.0]), "velocities must have 2 numbers"),
+        (decode_joints, _joints_with(efforts=[np.nan, 0.0]), "NaN"),
+        (decode_joints, _joints_with(names=[]), "non-empty list"),
+    ],
+)
+def test_malformed_actions_and_joints_are_refused_with_the_reason(decode, buf: bytes, match: str) -> None:
+    with pytest.raises(ProtocolError, match=match):
+        decode(buf)
 
 
 def test_encoders_refuse_sequence_numbers_beyond_int64() -> None:

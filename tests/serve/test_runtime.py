@@ -81,6 +81,28 @@ def test_truncated_jpeg_is_refused_not_grey_filled() -> None:
     assert decode_image(data, "jpeg", 10**7)[0].shape == (48, 64, 3)
 
 
+def test_the_pixel_limit_admits_an_image_of_exactly_that_many_pixels(models: dict[str, Path]) -> None:
+    """NR3D_MAX_IMAGE_PIXELS is the largest image served (docs/serving.md), for an encoded frame and for an
+    observation handed over in process alike: one row more is refused, naming the limit."""
+    limit = 48 * 64
+    pol = OnnxPolicy(models["act"], threads=1, max_image_pixels=limit)
+    try:
+        k = {c: intrinsics_from_fov(48, 64, 60) for c in CAMS}
+        for h in (48, 49):
+            ims = {c: rgb(i, h, 64) for i, c in enumerate(CAMS)}
+            frame = FrameMessage("r", h, 0, [encode_image(ims[c], c, "png") for c in CAMS], np.zeros(6), k)
+            obs = Observation(ims, np.zeros(6), k, seq=h)
+            if h * 64 <= limit:
+                assert pol.infer_frame(frame).seq == h and pol.infer(obs).seq == h
+                continue
+            with pytest.raises(InputError, match=f"over the limit of {limit} pixels"):
+                pol.infer_frame(frame)
+            with pytest.raises(InputError, match=f"64x49 exceeds the limit of {limit} pixels"):
+                pol.infer(obs)
+    finally:
+        pol.close()
+
+
 def test_png_decodes_exactly_as_rgb() -> None:
     im = rgb(2)
     np.testing.assert_array_equal(decode_image(encode_image(im, "c", "png").data, "png", 10**7)[0], im)
@@ -260,6 +282,100 @@ def test_queued_requests_fill_every_free_slot() -> None:
         b.close()
 
 
+def test_a_batch_never_exceeds_max_batch_even_with_requests_arriving_in_its_window() -> None:
+    """NR3D_MAX_BATCH bounds every run (its memory, the graph's batch axis): requests that arrive while a batch
+    is gathering during its window join it only up to that size; the rest wait for the next run."""
+    import threading
+
+    from nr3d_serve.runtime import Batcher, _Request
+
+    gate, sizes = threading.Event(), []
+
+    def run_batch(batch: list) -> np.ndarray:
+        sizes.append(len(batch))
+        if len(sizes) == 1:
+            gate.wait(5.0)  # the first (inline) run holds the only slot while the others queue
+        return np.zeros((len(batch), 1, 1), np.float32)
+
+    b = Batcher(run_batch, max_batch=2, window_s=0.3, concurrent_runs=1)
+    try:
+        first = threading.Thread(target=lambda: b.submit(_Request(None, None, None, Future(), 0.0)))
+        first.start()
+        while not sizes:
+            time.sleep(0.005)
+        futures = [b.submit(_Request(None, None, None, Future(), 0.0)) for _ in range(2)]
+        gate.set()  # the batching thread takes these two, then waits its window for more
+        time.sleep(0.05)
+        futures += [b.submit(_Request(None, None, None, Future(), 0.0)) for _ in range(3)]
+        for f in futures:
+            f.result(5.0)
+        first.join(5.0)
+        assert sum(sizes) == 6 and max(sizes) <= 2, sizes
+    finally:
+        gate.set()
+        b.close()
+
+
+def test_a_failed_run_fails_each_of_its_requests_and_a_closed_batcher_leaves_none_waiting() -> None:
+    """Nothing ever waits forever on a request: a run that raises fails every request batched into it (not
+    only the first), a request still queued when the runtime closes fails at once, and so does one submitted
+    afterwards. And each answer's timing says where its time went: waiting in the queue, or in the run."""
+    import threading
+
+    from nr3d_serve.errors import Nr3dError
+    from nr3d_serve.runtime import Batcher, _Request
+
+    gate, calls = threading.Event(), [0]
+
+    def run_batch(batch: list) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] == 1:
+            gate.wait(5.0)
+            time.sleep(0.1)  # a 100 ms run
+            return np.zeros((len(batch), 1, 1), np.float32)
+        raise RuntimeError("the graph failed")
+
+    b = Batcher(run_batch, max_batch=8, window_s=0.0)
+    try:
+        first = Future()
+        t = threading.Thread(target=lambda: b.submit(_Request(None, None, None, first, time.perf_counter())))
+        t.start()
+        while calls[0] == 0:
+            time.sleep(0.005)
+        queued = [b.submit(_Request(None, None, None, Future(), time.perf_counter())) for _ in range(3)]
+        gate.set()
+        _, queue_ms, infer_ms, n = first.result(5.0)
+        assert n == 1 and queue_ms < 50 and infer_ms >= 90, (queue_ms, infer_ms)  # ran at once, for 100 ms
+        for f in queued:  # batched into one run, which failed: each of them gets its error
+            with pytest.raises(RuntimeError, match="the graph failed"):
+                f.result(5.0)
+        assert calls[0] == 2
+        t.join(5.0)
+    finally:
+        gate.set()
+        b.close()
+
+    def slow(batch: list) -> np.ndarray:
+        gate2.wait(5.0)
+        return np.zeros((len(batch), 1, 1), np.float32)
+
+    gate2 = threading.Event()
+    b = Batcher(slow, max_batch=8, window_s=0.0)
+    t = threading.Thread(target=lambda: b.submit(_Request(None, None, None, Future(), 0.0)))
+    t.start()
+    while b._running == 0:
+        time.sleep(0.005)
+    waiting = [b.submit(_Request(None, None, None, Future(), 0.0)) for _ in range(2)]
+    b.close()  # the only slot is still busy: the two queued requests can never run
+    for f in waiting:
+        with pytest.raises(Nr3dError, match="closed"):
+            f.result(1.0)
+    with pytest.raises(Nr3dError, match="the policy runtime is closed"):
+        b.submit(_Request(None, None, None, Future(), 0.0))
+    gate2.set()
+    t.join(5.0)
+
+
 def test_concurrent_runs_answer_like_single_runs(models: dict[str, Path]) -> None:
     obs = [
         Observation(
@@ -331,6 +447,10 @@ def test_rgb8_frames_are_served(policy: OnnxPolicy) -> None:
     obs = frame_to_observation(FrameMessage("r", 4, 0, tall, np.zeros(6, np.float32), k), 10**6)
     for i, c in enumerate(CAMS):
         np.testing.assert_array_equal(obs.images[c], rgb(i, 40, 24))
+    with pytest.raises(
+        InputError, match="rgb8 3x2 needs 18 bytes, got 17"
+    ):  # a short blob: refused, not a 500
+        decode_image(bytes(17), "rgb8", 10**6, height=2, width=3)
 
 
 def test_non_finite_actions_are_refused_never_answered(
@@ -433,6 +553,10 @@ def test_frame_cameras_are_checked_before_any_image_is_decoded(policy: OnnxPolic
         policy.infer_frame(FrameMessage("r", 1, 0, ims + junk, np.zeros(6, np.float32), k))
     with pytest.raises(InputError, match=r"missing \['wrist'\]"):
         policy.infer_frame(FrameMessage("r", 1, 0, ims[:1], np.zeros(6, np.float32), k))
+    # two images under one camera's name: one of them would be served as that camera, silently
+    twice = [*ims, encode_image(rgb(9, 32, 32), "front", "png")]
+    with pytest.raises(InputError, match=r"camera\(s\) \['front'\] appear more than once"):
+        policy.infer_frame(FrameMessage("r", 1, 0, twice, np.zeros(6, np.float32), k))
 
 
 def test_numbers_beyond_float32_are_refused_not_turned_into_infinities(policy: OnnxPolicy) -> None:
@@ -452,6 +576,13 @@ def test_foreign_or_broken_models_are_refused(tmp_path: Path, models: dict[str, 
     onnx.save(m, str(tmp_path / "foreign.onnx"))
     with pytest.raises(CheckpointError, match="not an nr3d policy"):
         OnnxPolicy(tmp_path / "foreign.onnx")
+    m = onnx.load(str(models["act"]))
+    for p in m.metadata_props:
+        if p.key == "nr3d.format_version":
+            p.value = "2"
+    onnx.save(m, str(tmp_path / "newer.onnx"))
+    with pytest.raises(CheckpointError, match="nr3d format version '2' is not supported"):
+        OnnxPolicy(tmp_path / "newer.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"not onnx at all")
     with pytest.raises(CheckpointError, match="cannot load"):
         OnnxPolicy(tmp_path / "junk.onnx")

@@ -306,3 +306,37 @@ def test_queries_queued_when_the_service_stops_are_answered_unavailable(
     assert kinds.count("actions") >= 1, [decode_error(a[0]) for a in answers]
     errors = [decode_error(a[0]) for a in answers if message_kind(a[0]) == "error"]
     assert len(errors) >= 3 and all(e.code == "unavailable" for e in errors), errors
+
+
+def test_the_request_path_enforces_the_body_limit_and_counts_each_outcome(models: dict[str, Path]) -> None:
+    """What ``nr3d/<r>/act`` and ``nr3d/<r>/frame`` share (``ZenohNode.process``): a message over
+    NR3D_MAX_BODY_BYTES is refused unread like on HTTP, answers and refusals are counted by outcome, and a
+    runtime that cannot serve (closed) is an internal error, not the robot's bad request."""
+    from nr3d_serve import zenoh_node
+    from nr3d_serve.metrics import Metrics
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.settings import load_settings
+
+    good = frame(1, 5)
+    settings = load_settings(model=str(models["act"]), max_body_bytes=len(good) + 10, max_frame_age_ms=0)
+    pol = OnnxPolicy(models["act"], threads=1)
+    node = zenoh_node.ZenohNode(pol, settings, Metrics())  # not started: no session needed for process()
+
+    def count(name: str, **labels: str) -> float:
+        return metric_value(node.metrics.render()[0].decode(), name, **labels)
+
+    try:
+        assert decode_actions(node.process("r1", good, "act"))[0].seq == 5
+        assert count("nr3d_requests_total", transport="zenoh", outcome="ok") == 1
+        big = frame(1, 6) + b"\x00" * 11  # trailing bytes past the limit: never decoded
+        e = decode_error(node.process("r1", big, "act"))
+        assert e.code == "bad_request" and "exceeds the limit" in e.message, e
+        assert count("nr3d_zenoh_errors_total", code="bad_request") == 1
+        pol.close()
+        e = decode_error(node.process("r1", good, "act"))
+        assert (e.code, e.seq) == ("internal", 5) and "closed" in e.message, e
+        assert count("nr3d_requests_total", transport="zenoh", outcome="internal") == 1
+        assert count("nr3d_requests_total", transport="zenoh", outcome="ok") == 1
+    finally:
+        node.close()
+        pol.close()
