@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import platform
 import struct
 import time
@@ -588,6 +589,23 @@ def test_foreign_or_broken_models_are_refused(tmp_path: Path, models: dict[str, 
         OnnxPolicy(tmp_path / "junk.onnx")
     with pytest.raises(CheckpointError, match="does not exist"):
         OnnxPolicy(tmp_path / "missing.onnx")
+
+
+def test_a_graph_answering_another_shape_than_its_spec_is_refused_not_served(tmp_path: Path) -> None:
+    """A model file whose metadata was edited (or written by another exporter) so that its spec promises a
+    chunk of 5 while the graph computes 4: no client gets a chunk that is not what the spec says."""
+    m = onnx.load(str(build_contract_model(tmp_path / "c.onnx", cameras=("front",), chunk=4)))
+    prop = next(p for p in m.metadata_props if p.key == "nr3d.spec")
+    spec = json.loads(prop.value)
+    prop.value = json.dumps({**spec, "chunk_size": 5})
+    onnx.save(m, str(tmp_path / "c5.onnx"))
+    policy = OnnxPolicy(tmp_path / "c5.onnx")
+    try:
+        obs = Observation({"front": rgb(0, 32, 32)}, np.zeros(6), {"front": intrinsics_from_fov(32, 32, 60)})
+        with pytest.raises(CheckpointError, match=r"graph answered shape \(1, 4, 6\), spec says \(1, 5, 6\)"):
+            policy.infer(obs)
+    finally:
+        policy.close()
 
 
 def test_settings_are_validated_with_the_variable_named(
