@@ -222,8 +222,27 @@ def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_s
     row = next(x for x in text.splitlines() if x.startswith("| place_in_bin |"))
     assert row.startswith("| place_in_bin | 0 | 40 | **0.60** (3/5;") and "| **0.40** (2/5;" in row
     assert row.endswith("| +0.20 | 2 / 1 (p ≈ 1) | 0.0500 / – |")
-    assert "stack_cube" not in text
+    assert not any(x.startswith("| stack_cube") for x in text.splitlines())
     assert pc.one_camera_lines({tree: {k: v for k, v in results.items() if k[1] != "2d_front"}}) == []
+    # a second seed's tree, with stack_cube too: place_in_bin pooled over both seeds, and the mean of the tasks
+    seed1 = tmp_path / "claim_long_seed1"
+    for task in ("place_in_bin", "stack_cube"):
+        for variant in ("fused", "fused_front"):
+            cfg = pc.variant_config(task, pc.VARIANTS[variant], pc.Recipe(steps=40, seed=1))
+            pc.write_json(seed1 / "configs" / f"{task}_{variant}.json", cfg)
+    more = {
+        ("place_in_bin", "fused_front"): res([True, False, False, False, False]),
+        ("place_in_bin", "2d_front"): res([True, True, True, False, False]),
+        ("stack_cube", "fused_front"): res([True, True, False, False, False]),
+        ("stack_cube", "2d_front"): res([False, False, False, False, False]),
+    }
+    lines = pc.one_camera_lines({tree: results, seed1: more})
+    pooled_row = next(x for x in lines if x.startswith("| place_in_bin | **pooled** |"))
+    # 4/10 vs 5/10; splits 2 / 1 and 0 / 2 sum to 2 / 3: exact p = 2 (1 + 5 + 10) / 2^5 = 1
+    assert "| **0.40** (4/10;" in pooled_row and "| -0.10 (z ≈ -0.4) | 2 / 3 (p ≈ 1) |" in pooled_row
+    mean_row = next(x for x in lines if x.startswith("| **mean** (2 tasks) |"))
+    # place_in_bin 0.40 / 0.50, stack_cube 0.40 / 0.00; splits 2 / 1, 0 / 2, 2 / 0 sum to 4 / 3
+    assert "| **0.400** | **0.250** | **+0.150** | 4 / 3 (p ≈ 1) |" in mean_row
 
 
 def test_pooled_seeds_sum_their_paired_splits_and_name_the_seeds_that_have_episode_rows(pc):
