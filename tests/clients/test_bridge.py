@@ -21,7 +21,7 @@ import time
 import can
 import numpy as np
 import pytest
-from nr3d_clients.arm_config import bridge_config_to_dict, load_bridge_config
+from nr3d_clients.arm_config import BridgeConfig, bridge_config_to_dict, load_bridge_config
 from nr3d_clients.bridge import (
     Bridge,
     BridgeNode,
@@ -631,7 +631,10 @@ def test_estop_zero_gains_then_disable_latched_until_reset(arm):
     assert st.mode == "holding" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
 
 
-@pytest.mark.parametrize("field", ["max_step", "max_velocity", "watchdog_hold_s", "trip_velocity"])
+@pytest.mark.parametrize(
+    "field",
+    ["max_step", "max_velocity", "watchdog_hold_s", "watchdog_disable_s", "trip_velocity", "start_margin"],
+)
 @pytest.mark.parametrize("value", [math.nan, -0.1, 0.0, math.inf])
 def test_invalid_safety_limits_are_refused_with_the_value_quoted(field, value):
     with pytest.raises(SafetyError, match=f"{field}={value!r}".replace("(", r"\(").replace(".", r"\.")):
@@ -849,6 +852,68 @@ def test_invalid_gains_ranges_and_watchdog_order_are_refused():
         koch_bridge_config(trip_velocity=40.0)
     with pytest.raises(ConfigError, match="control_hz=-30"):
         koch_bridge_config(control_hz=-30)
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "match"),
+    [
+        (lambda: koch_bridge_config(max_missed_replies=0), SafetyError, r"max_missed_replies=0 is invalid"),
+        (lambda: JointLimits((1.0,), (1.0,)), SafetyError, r"lower=1\.0 >= upper=1\.0"),  # an empty range
+        (lambda: JointLimits((-math.inf,), (1.0,)), SafetyError, r"lower\[0\]=-inf is invalid"),
+        (
+            lambda: JointLimits((0.0, 0.0), (1.0, 1.0), (1.0,)),
+            SafetyError,
+            "1 max_torque values for 2 joints",
+        ),
+        (lambda: MotorGains((501.0,), (0.1,)), SafetyError, r"kp\[0\]=501\.0 exceeds the MIT range"),
+        (lambda: MotorGains((5.0,), (5.5,)), SafetyError, r"kd\[0\]=5\.5 is outside the MIT range"),
+        # a trip speed the motors' replies saturate at could never fire
+        (lambda: koch_bridge_config(trip_velocity=30.0), SafetyError, r"must be below motor 'shoulder_pan'"),
+        (lambda: koch_bridge_config(trip_velocity=2.0), SafetyError, "must exceed max_velocity=2.0"),
+        (lambda: koch_bridge_config(bitrate=0), ConfigError, "bitrate=0 must be a positive integer"),
+        (lambda: koch_bridge_config(gains=MotorGains((5.0,), (0.1,))), ConfigError, "6 motors but 1 gains"),
+        (
+            lambda: _from_dict(
+                {"motors": [{"name": "shoulder_pan", "can_id": 1, "master_id": 0x11, "lower": -13.0}]}
+            ),
+            SafetyError,
+            r"range \[-13\.0, 2\.2\] exceeds the motor's P_MAX 12\.5",
+        ),
+        # a mistyped key would silently leave the default limit in force
+        (
+            lambda: _from_dict(
+                {"motors": [{"name": "gripper", "can_id": 6, "master_id": 0x16, "max_torqe": 0.2}]}
+            ),
+            ConfigError,
+            r"motors\[0\] \('gripper'\) has unknown keys \['max_torqe'\]",
+        ),
+        (
+            lambda: _from_dict({"safety": {"max_stp": 0.05}}),
+            ConfigError,
+            r"unknown safety keys \['max_stp'\]",
+        ),
+        (lambda: _from_dict({"chanel": "can1"}), ConfigError, r"unknown keys \['chanel'\]"),
+    ],
+)
+def test_unsafe_or_mistyped_bridge_settings_are_refused(build, error, match) -> None:
+    with pytest.raises(error, match=match):
+        build()
+
+
+def _from_dict(d: dict) -> BridgeConfig:
+    from nr3d_clients.arm_config import bridge_config_from_dict
+
+    return bridge_config_from_dict(d)
+
+
+def test_a_koch_joint_listed_alone_inherits_its_own_defaults() -> None:
+    """A file listing only the elbow gets the elbow's CAN ids, gains, range and torque limit, not the first
+    joint's (its ids would command the shoulder motor)."""
+    cfg = _from_dict({"motors": [{"name": "elbow_flex"}]})
+    assert (cfg.motors[0].can_id, cfg.motors[0].master_id) == (3, 0x13)
+    assert (cfg.gains.kp, cfg.gains.kd) == ((6.0,), (0.15,))
+    lim = cfg.safety.joint_limits
+    assert (lim.lower, lim.upper, lim.max_torque) == ((-1.57,), (1.45,), (0.5,))
 
 
 def test_config_file_round_trip_and_bad_values_in_files(tmp_path):

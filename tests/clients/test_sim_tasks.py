@@ -6,7 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from nr3d_clients.sim.arm_model import BLOCK_HALF, CUBE_HALF, GRIPPER_CLOSED, GRIPPER_OPEN
+from nr3d_clients.sim.arm_model import (
+    BIN_HEIGHT,
+    BLOCK_HALF,
+    CUBE_HALF,
+    ERASER_HALF,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+)
 from nr3d_clients.sim.env import KochSim, PDTorqueSource
 from nr3d_clients.sim.expert import IKSolver, jaw_yaw_for, top_down_rotation
 from nr3d_clients.sim.recorder import PDDrive, run_expert_episode
@@ -58,6 +65,8 @@ def test_eval_split_uses_seeds_disjoint_from_training():
     train = {episode_seed("train", i) for i in range(500)}
     ev = {episode_seed("eval", i) for i in range(500)}
     assert not train & ev and min(ev) >= EVAL_SEED_OFFSET
+    # a base seed moves both splits (nr3d-sim eval --seed 5 scores other layouts than --seed 0)
+    assert (episode_seed("train", 3, 5), episode_seed("eval", 3, 5)) == (8, EVAL_SEED_OFFSET + 8)
     with pytest.raises(ConfigError, match="split"):
         episode_seed("test", 0)
     with pytest.raises(ConfigError, match="unknown task 'juggle'"):
@@ -83,6 +92,7 @@ def test_reset_refuses_a_negative_seed_with_a_clear_error(sims):
 
 def test_time_limits_convert_to_control_ticks():
     assert get_task("touch_cube").max_ticks(30.0) == round(get_task("touch_cube").time_limit_s * 30)
+    assert get_task("stack_cube").max_ticks(12.3) == 197  # 196.8 ticks: the whole time limit, rounded up
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
@@ -220,3 +230,60 @@ def test_a_cube_tumbling_across_the_block_is_not_a_stack(sims):
         judged.append(task.success(sim))
     assert sim.object_pose("cube")[0][2] == pytest.approx(CUBE_HALF, abs=0.002)  # it ended on the table
     assert not any(judged), [i for i, ok in enumerate(judged) if ok]
+
+
+def _judge(sim: KochSim, task: str, poses: dict[str, list[float]], q: np.ndarray | None = None) -> bool:
+    """Success of ``task`` on one still physics state: objects at ``poses`` (upright, at rest), the arm at ``q``
+    (default: its zero pose, clear of the table's objects); contacts are those of that state."""
+    for name, pos in poses.items():
+        _put(sim, name, pos, [1.0, 0.0, 0.0, 0.0])
+        vadr = sim.model.joint(f"{name}_free").dofadr[0]
+        sim.data.qvel[vadr : vadr + 6] = 0.0
+    sim.set_joint_positions(np.zeros(6) if q is None else q)  # mj_forward: poses and contacts of this state
+    return get_task(task).success(sim)
+
+
+def _closed_on(sim: KochSim, target: np.ndarray) -> np.ndarray:
+    """Joint angles with the jaws top-down at ``target`` and closed (on an object there)."""
+    rot = top_down_rotation(jaw_yaw_for(0.0, arm_azimuth(target)))
+    q, err = IKSolver(sim.model).solve(target, rot, sim.joint_positions())
+    assert err < 0.005
+    q[5] = GRIPPER_CLOSED
+    return q
+
+
+def test_a_stack_is_the_cube_resting_on_the_blocks_top_and_let_go(sims):
+    sim = sims["stack_cube"]
+    sim.reset("stack_cube", 3)
+    block, top = np.array([0.0, 0.15, BLOCK_HALF[2]]), 2 * BLOCK_HALF[2]
+    on_top = block + np.array([0.0, 0.0, BLOCK_HALF[2] + CUBE_HALF])
+    assert _judge(sim, "stack_cube", {"block": block, "cube": on_top})
+    # level with the top face but beside the block, or still 2 cm above it: not on it
+    beside = [block[0] + BLOCK_HALF[0] + CUBE_HALF + 0.01, block[1], top + CUBE_HALF]
+    assert not _judge(sim, "stack_cube", {"block": block, "cube": beside})
+    assert not _judge(sim, "stack_cube", {"block": block, "cube": on_top + np.array([0.0, 0.0, 0.02])})
+    # the block stacked onto the cube is the other task
+    cube = [block[0], block[1], CUBE_HALF]
+    assert not _judge(
+        sim, "stack_cube", {"cube": cube, "block": [block[0], block[1], 2 * CUBE_HALF + BLOCK_HALF[2]]}
+    )
+    # still in the closed jaws: not yet stacked
+    assert not _judge(sim, "stack_cube", {"block": block, "cube": on_top}, _closed_on(sim, on_top))
+
+
+def test_place_in_bin_needs_the_eraser_inside_below_the_rim_and_let_go(sims):
+    sim = sims["place_in_bin"]
+    sim.reset("place_in_bin", 3)
+    bin_pos, _ = sim.object_pose("bin")
+    inside = bin_pos + np.array([0.0, 0.0, ERASER_HALF[2] + 0.004])
+    assert _judge(sim, "place_in_bin", {"eraser": inside})
+    assert not _judge(
+        sim, "place_in_bin", {"eraser": bin_pos + np.array([0.0, 0.08, ERASER_HALF[2]])}
+    )  # beside it in y
+    assert not _judge(
+        sim, "place_in_bin", {"eraser": bin_pos + np.array([0.08, 0.0, ERASER_HALF[2]])}
+    )  # ... in x
+    assert not _judge(
+        sim, "place_in_bin", {"eraser": bin_pos + np.array([0.0, 0.0, BIN_HEIGHT + 0.03])}
+    )  # above it
+    assert not _judge(sim, "place_in_bin", {"eraser": inside}, _closed_on(sim, inside))  # still held

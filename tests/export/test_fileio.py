@@ -89,6 +89,10 @@ def test_staged_files_land_together_or_not_at_all(tmp_path: Path, monkeypatch) -
         "a.onnx",
         "repo",
     ]
+    # a file is never staged over a directory (the commit would replace the whole directory by it)
+    with StagedFiles() as staged, pytest.raises(IsADirectoryError, match="is a directory"):
+        staged.add_file(tmp_path / "repo", b"model bytes")
+    assert (tmp_path / "repo" / "m" / "1" / "model.onnx").read_bytes() == b"m"
 
 
 def test_dir_write_problem_names_what_stands_in_the_way(tmp_path: Path) -> None:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from nr3d_export.data.lerobot import LeRobotDataset, LeRobotWriter
-from nr3d_export.data.stats import compute_stats
+from nr3d_export.data.stats import MIN_STD, array_stats, compute_stats
 from nr3d_export.data.synthetic import write_synthetic_dataset
 
 from nr3d_serve.errors import ConfigError, DatasetError
@@ -67,6 +69,10 @@ def test_round_trip(tmp_path, video):
     np.testing.assert_allclose(ds.action, np.array(written["action"], np.float32))
     assert list(ds.frame_index[18:22]) == [18, 19, 0, 1]
     assert list(ds.episode_index[18:22]) == [0, 0, 1, 1]
+    # seconds since the episode's start, at 30 fps
+    np.testing.assert_allclose(ds.timestamp[18:22], [18 / 30, 19 / 30, 0.0, 1 / 30], rtol=1e-6)
+    with pytest.raises(IndexError, match=r"frame -1 out of range \[0, 37\)"):
+        ds.frame(-1)  # not the last frame by Python's negative indexing
     f = ds.frame(25)
     assert f["task"] == "place" and f["episode_index"] == 1 and f["frame_index"] == 5
     for cam in ("front", "side"):
@@ -108,6 +114,10 @@ def test_metadata_and_stats(tmp_path):
     a = np.array(written["action"], np.float64)
     np.testing.assert_allclose(stats_file["action"]["mean"], a.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(stats_file["action"]["std"], a.std(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats_file["action"]["min"], a.min(0), rtol=1e-6)
+    np.testing.assert_allclose(
+        stats_file["observation.state"]["max"], np.array(written["state"]).max(0), rtol=1e-6
+    )
     assert stats_file["action"]["count"] == [37]
     img_mean = np.array(stats_file["observation.images.front"]["mean"])
     assert img_mean.shape == (3, 1, 1) and 0.0 < img_mean.min() < img_mean.max() < 1.0
@@ -118,6 +128,42 @@ def test_metadata_and_stats(tmp_path):
     np.testing.assert_allclose(st["state"]["max"], np.array(written["state"]).max(0), rtol=1e-6)
     only_first = compute_stats(ds, episodes=[0])
     np.testing.assert_allclose(only_first["action"]["min"], a[:20].min(0), rtol=1e-6)
+    # a joint that never moves (a locked wrist) gets the floor std, not 0 to divide by
+    locked = array_stats(np.column_stack([np.full(5, 0.3), np.arange(5.0)]))
+    assert locked["std"][0] == np.float32(MIN_STD) and locked["std"][1] == pytest.approx(np.arange(5.0).std())
+
+
+def test_an_overwrite_that_fails_to_move_in_keeps_the_old_dataset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """finalize(overwrite=True) sets the old dataset aside, then moves the new one in; if that second move fails
+    (a full or read-only disk, a Ctrl-C in between), the old one goes back: the path never ends up empty."""
+    import nr3d_export.data.lerobot as lerobot
+
+    root = tmp_path / "ds"
+
+    def write(action: float, overwrite: bool) -> LeRobotWriter:
+        w = LeRobotWriter(root, 30, "koch", ["front"], (32, 32), NAMES, NAMES, overwrite=overwrite)
+        w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.full(6, action), "t")
+        w.save_episode()
+        return w
+
+    write(1.0, False).finalize()
+    w = write(2.0, True)
+    real = os.replace
+
+    def failing(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+        if Path(dst) == root and ".old-" not in str(src):
+            raise OSError(28, "No space left on device")
+        real(src, dst)
+
+    monkeypatch.setattr(lerobot.os, "replace", failing)
+    with pytest.raises(DatasetError, match=r"could not move the new dataset into place.*still holds the old"):
+        w.finalize()
+    monkeypatch.setattr(lerobot.os, "replace", real)
+    np.testing.assert_array_equal(LeRobotDataset(root).action, np.ones((1, 6), np.float32))
+    w.abort()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temp or set-aside copy left
 
 
 def test_writer_is_atomic_and_validates(tmp_path):
@@ -138,12 +184,18 @@ def test_writer_is_atomic_and_validates(tmp_path):
         w.add_frame({"back": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
     with pytest.raises(DatasetError, match=r"action .*nan.* must be 6 finite numbers"):
         w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), [0, 0, 0, 0, 0, np.nan], "t")
+    with pytest.raises(DatasetError, match=r"state .*inf.* must be 6 finite numbers"):
+        w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, [0, 0, np.inf, 0, 0, 0], np.zeros(6), "t")
     with pytest.raises(DatasetError, match="no episodes"):
         w.finalize()
     w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.zeros(6), "t")
     w.discard_episode()  # a failed demonstration is dropped, not saved
     w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.ones(6), "t")
     w.save_episode()
+    w.add_frame({"front": np.zeros((32, 32, 3), np.uint8)}, np.zeros(6), np.ones(6), "t")
+    with pytest.raises(DatasetError, match="1 frames were added but not saved"):
+        w.finalize()  # not silently dropped
+    w.discard_episode()
     w.finalize()
     ds = LeRobotDataset(root)
     assert ds.num_frames == 1 and ds.intrinsics is None and ds.action_kinds is None
@@ -165,6 +217,14 @@ def test_writer_is_atomic_and_validates(tmp_path):
         LeRobotWriter(
             tmp_path / "x", 30, "k", ["front", "side"], (32, 32), NAMES, NAMES, {"front": np.eye(3)}
         )
+    with pytest.raises(ConfigError, match="fps must be a positive number, got inf"):
+        LeRobotWriter(tmp_path / "x", float("inf"), "k", ["front"], (32, 32), NAMES, NAMES)
+    flipped = intrinsics_from_fov(32, 32, 60.0) * np.array([[-1.0], [1.0], [1.0]])  # fx < 0
+    with pytest.raises(ConfigError, match="intrinsics for 'front' must be a finite 3x3"):
+        LeRobotWriter(tmp_path / "x", 30, "k", ["front"], (32, 32), NAMES, NAMES, {"front": flipped})
+    with pytest.raises(ConfigError, match=r"depth cameras \['side'\] are not among cameras \['front'\]"):
+        LeRobotWriter(tmp_path / "x", 30, "k", ["front"], (32, 32), NAMES, NAMES, depth_cameras=["side"])
+    assert not (tmp_path / "x").exists()
 
 
 def test_broken_datasets_raise_dataset_error_naming_the_problem(tmp_path):
@@ -208,6 +268,10 @@ def test_synthetic_dataset_depth_and_no_intrinsics(tmp_path):
     d = ds.depth("front")
     assert d.shape == (5, 64, 64) and d.dtype == np.float32
     np.testing.assert_allclose(np.unique(d), [0.6, 1.0], atol=1e-3)  # float16 storage
+    np.testing.assert_array_equal(ds.depth("side", rows=[4, 0]), ds.depth("side")[[4, 0]])
+    for rows in ([-1], [5]):  # a negative row is not the last map
+        with pytest.raises(DatasetError, match=r"depth rows must lie in \[0, 5\)"):
+            ds.depth("front", rows=rows)
 
 
 def test_reader_and_writer_do_not_import_torch():
@@ -263,6 +327,68 @@ def test_malformed_info_json_is_a_dataset_error(tmp_path, edit, needle):
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match=needle):
         LeRobotDataset(root)
+
+
+def _edit_data(root, **columns) -> None:
+    """Replace columns of the (only) data file: name -> new array or pyarrow array."""
+    p = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    for name, values in columns.items():
+        t = t.set_column(t.column_names.index(name), name, values)
+    pq.write_table(t, p)
+
+
+def test_data_files_that_disagree_with_their_metadata_are_refused_on_open(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=4, image_size=(32, 32))
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    index, episode = data.column("index").to_numpy(), data.column("episode_index").to_numpy()
+    action = data.column("action").to_pylist()
+    _edit_data(root, index=pa.array(np.where(index == 7, 9, index)))  # a gap: row 7 missing
+    with pytest.raises(DatasetError, match=r"'index' column is not 0\.\.N-1 without gaps"):
+        LeRobotDataset(root)
+    _edit_data(root, index=pa.array(index), episode_index=pa.array(np.where(index == 2, 1, episode)))
+    with pytest.raises(DatasetError, match=r"episode 0: metadata says rows \[0, 4\)"):
+        LeRobotDataset(root)
+    bad = [list(a) for a in action]
+    bad[5][2] = float("nan")
+    _edit_data(root, episode_index=pa.array(episode), action=pa.array(bad, data.schema.field("action").type))
+    with pytest.raises(DatasetError, match="state or action contains NaN"):
+        LeRobotDataset(root)
+    _edit_data(root, action=data.column("action"))
+    assert LeRobotDataset(root).num_frames == 8  # the files as written open
+    ep = root / "meta/episodes/chunk-000/file-000.parquet"
+    pq.write_table(pq.read_table(ep).slice(0, 1), ep)  # episode 1's rows belong to no episode
+    with pytest.raises(DatasetError, match="episodes cover 4 frames; data files hold 8"):
+        LeRobotDataset(root)
+
+
+@pytest.mark.parametrize(
+    ("edit", "read", "needle"),
+    [
+        (
+            lambda i: i["features"]["observation.images.side"]["info"].update({"nr3d.intrinsics": [[1.0]]}),
+            lambda ds: ds.intrinsics,
+            "must be a finite 3x3 matrix",
+        ),
+        (
+            lambda i: i["features"]["observation.images.front"]["info"]["nr3d.intrinsics"][0].__setitem__(
+                0, float("nan")
+            ),
+            lambda ds: ds.intrinsics,
+            "must be a finite 3x3 matrix",
+        ),
+        (
+            lambda i: i["features"]["action"].update(info={"nr3d.action_kinds": ["continuous"] * 5}),
+            lambda ds: ds.action_kinds,
+            "has not one kind per action",
+        ),
+    ],
+)
+def test_malformed_camera_and_action_metadata_is_a_dataset_error_when_read(tmp_path, edit, read, needle):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    _edit_info(root, edit)
+    with pytest.raises(DatasetError, match=needle):
+        read(LeRobotDataset(root))
 
 
 def test_a_dataset_without_episodes_is_refused_on_open(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import warnings
 from typing import ClassVar
 
@@ -583,6 +584,22 @@ def test_presets_and_round_trip(tmp_path) -> None:
         ({"depth_scale": 5}, "divides the image size (96, 128)"),
         ({"branch_dropout": 1.0}, "branch_dropout = 1.0"),
         ({"branch_dropout": 0.5, "fusion": "none"}, "0 with fusion 'none'"),
+        ({"branch_dropout": 0.5, "fusion": "pseudo3d"}, "0 with fusion 'pseudo3d'"),
+        ({"chunk_size": True}, "chunk_size = True"),  # a JSON true is not the integer 1
+        ({"depth_range": (-0.1, 1.0)}, "(-0.1, 1.0)"),  # points behind the camera
+        ({"depth_range": (0.25, math.inf)}, "(0.25, inf)"),
+        ({"fov_deg": 180.0}, "fov_deg = 180.0"),  # tan(90 deg): a zero focal length
+        ({"cameras": ("front", "front")}, "unique names"),
+        ({"image_size": (8, 128)}, "image_size = (8, 128)"),
+        ({"backbone": "vit", "image_size": (96, 120)}, "multiples of vit_patch=16"),
+        ({"pretrained": "r3m.pt"}, "None for backbone 'cnn'"),
+        ({"norm": "group", "cnn_channels": (12, 64)}, "multiples of 8 with norm='group'"),
+        ({"depth_model": "depth_anything_v2"}, "depth_model_path = None"),
+        ({"kernel_size": 4}, "kernel_size = 4"),
+        ({"head": "diffusion", "chunk_size": 16, "norm": "group", "ddim_steps": 101}, "ddim_steps = 101"),
+        ({"val_fraction": 1.0}, "val_fraction = 1.0"),  # nothing left to train on
+        ({"ema_decay": 1.0}, "ema_decay = 1.0"),  # the average would never move
+        ({"train.fusion": "add"}, "unknown setting 'train.fusion'"),  # a field of the other section
     ],
 )
 def test_config_validation_quotes_the_bad_value(overrides: dict, quoted: str) -> None:
@@ -625,6 +642,17 @@ def test_config_names_and_dataset_without_intrinsics(tmp_path) -> None:
         get_config("tinyy")
     with pytest.raises(ConfigError, match="unknown setting 'fusionn'"):
         get_config("tiny", fusionn="add")
+    # a mistyped section or setting in a JSON config is refused, not silently trained with the defaults
+    for d, needle in (
+        ({"polcy": {"fusion": "concat"}}, r"unknown config sections \['polcy'\]"),
+        ({"policy": {"fusionn": "concat"}}, r"unknown policy settings \['fusionn'\]"),
+    ):
+        with pytest.raises(ConfigError, match=needle):
+            config_from_dict(d)
+    # "base" is the starting point of both sections: only the settings given change
+    paper = config_from_dict({"base": "paper", "train": {"steps": 7}})
+    assert paper.train == dataclasses.replace(PRESETS["paper"].train, steps=7)
+    assert paper.policy == PRESETS["paper"].policy
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ConfigError, match=r"bad\.json"):
@@ -642,6 +670,8 @@ def test_config_names_and_dataset_without_intrinsics(tmp_path) -> None:
         resolve_intrinsics_mode(dataclasses.replace(cfg, intrinsics="implicit"), False).intrinsics
         == "implicit"
     )
+    # the 2D-only baseline back-projects nothing: it trains on a dataset without intrinsics
+    assert resolve_intrinsics_mode(dataclasses.replace(cfg, fusion="none"), False).fusion == "none"
 
 
 # ----------------------------------------------------------------------------------------- review findings

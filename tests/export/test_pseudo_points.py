@@ -62,6 +62,17 @@ def test_affine_change_of_disparity_leaves_points_unchanged(depth_range: tuple[f
     assert not torch.allclose(pseudo_point_map(-disp, k, depth_range), ref)
 
 
+def test_each_image_is_normalised_on_its_own_not_by_its_batch() -> None:
+    """A batch gives every image the points it gets alone (batched inference = one by one)."""
+    g = torch.Generator().manual_seed(0)
+    disp = torch.rand(2, 1, 6, 8, generator=g) * torch.tensor([1.0, 50.0]).view(2, 1, 1, 1)
+    k = torch.from_numpy(intrinsics_from_fov(6, 8, 50.0)).expand(2, 3, 3)
+    both = pseudo_point_map(disp, k)
+    for i in range(2):
+        torch.testing.assert_close(both[i : i + 1], pseudo_point_map(disp[i : i + 1], k[i : i + 1]))
+        assert both[i, 2].min() == pytest.approx(0.25) and both[i, 2].max() == pytest.approx(1.0)
+
+
 def test_constant_disparity_gives_finite_points() -> None:
     disp = torch.full((2, 1, 8, 8), 3.0)
     k = torch.from_numpy(intrinsics_from_fov(8, 8, 45.0)).expand(2, 3, 3)
@@ -123,6 +134,12 @@ def test_implicit_intrinsics_start_at_fov_prior_and_learn() -> None:
     p = pseudo_point_map(torch.rand(3, 1, 48, 64), k[:, 0])
     p[:, 0].abs().sum().backward()
     assert mod.log_scale.grad is not None and mod.log_scale.grad[0] != 0
+    # the learnt scale changes fx and fy together (square pixels), the principal point not at all
+    with torch.no_grad():
+        mod.log_scale[1] = 0.3
+    k = mod(torch.zeros(1))[0, 1].detach()
+    assert float(k[0, 0]) == pytest.approx(mod.f0 * np.exp(0.3)) and float(k[1, 1]) == float(k[0, 0])
+    assert (float(k[0, 2]), float(k[1, 2])) == (32.0, 24.0)
 
 
 @pytest.mark.parametrize(("s", "t"), [(1e-4, 0.1), (1e-3, 5.0), (0.1, 10.0)])

@@ -519,7 +519,16 @@ class LeRobotWriter:
         if self.root.exists():  # only with overwrite=True (checked in __init__)
             old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
             os.replace(self.root, old)
-            os.replace(self._tmp, self.root)
+            try:
+                os.replace(self._tmp, self.root)
+            except BaseException as e:  # the old dataset goes back: root is never left missing
+                os.replace(old, self.root)
+                self._broken = f"finalize could not move the new dataset into place ({e!r})"
+                if not isinstance(e, Exception):
+                    raise
+                raise DatasetError(
+                    f"{self._broken}; {str(self.root)!r} still holds the old dataset: abort() the new one"
+                ) from e
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(self._tmp, self.root)
