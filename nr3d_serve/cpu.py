@@ -8,13 +8,13 @@ from pathlib import Path
 from typing import Any
 
 
-def cpu_int8_support() -> dict[str, Any]:
+def cpu_int8_support(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, Any]:
     """The CPU's name and whether it has the int8 dot-product instructions that make onnxruntime's u8s8 kernels
-    fast and exact: ``vnni`` (AVX-512 VNNI or AVX-VNNI) and ``amx`` (AMX-INT8). Linux reads /proc/cpuinfo;
-    elsewhere both are False."""
+    fast and exact: ``vnni`` (AVX-512 VNNI or AVX-VNNI) and ``amx`` (AMX-INT8). Linux reads /proc/cpuinfo
+    (``cpuinfo``: another file in its format); elsewhere both are False."""
     name, flags = "", set()
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
+        for line in Path(cpuinfo).read_text().splitlines():
             if line.startswith("model name") and not name:
                 name = line.split(":", 1)[1].strip()
             elif line.startswith("flags"):

@@ -19,7 +19,7 @@ from nr3d_serve.errors import ConfigError
 from nr3d_serve.zenoh_config import split_endpoints
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
-ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")
+ROBOT_ID_RE = re.compile(r"[A-Za-z0-9_\-.]+")  # always fullmatch: re.match with "$" lets "arm1\n" through
 
 CsvList = Annotated[list[str], NoDecode]
 
@@ -152,7 +152,7 @@ class Settings(BaseSettings):
         if "*" in v:
             return ["*"]
         for r in v:
-            if not ROBOT_ID_RE.match(r):
+            if not ROBOT_ID_RE.fullmatch(r):
                 raise ValueError(f"robot id {r!r} may only use letters, digits, '_', '-', '.'")
         return v
 
@@ -175,7 +175,7 @@ class Settings(BaseSettings):
     @field_validator("instance")
     @classmethod
     def _instance(cls, v: str) -> str:
-        if not ROBOT_ID_RE.match(v):
+        if not ROBOT_ID_RE.fullmatch(v):
             raise ValueError(f"instance {v!r} may only use letters, digits, '_', '-', '.'")
         return v
 

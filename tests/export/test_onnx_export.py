@@ -668,3 +668,145 @@ def test_verification_without_any_parity_source_is_refused(checkpoint: Path, tmp
     assert rc == 2 and "no parity check" in capsys.readouterr().err
     assert not (tmp_path / "c.onnx").exists()
     assert main([str(checkpoint), "--random-samples", "0", "--no-verify"]) == 0
+
+
+def _graph(inputs: list[tuple[str, int, list]], outputs: list[tuple[str, int, list]], init: bool = False):
+    """A graph whose declared inputs and outputs are all that matters here (Triton's config reads only them)."""
+    vi = onnx.helper.make_tensor_value_info
+    g = onnx.helper.make_graph(
+        [],
+        "g",
+        [vi(n, t, s) for n, t, s in inputs] + ([vi("w", onnx.TensorProto.FLOAT, [2])] if init else []),
+        [vi(n, t, s) for n, t, s in outputs],
+        initializer=[onnx.numpy_helper.from_array(np.zeros(2, np.float32), "w")] if init else [],
+    )
+    return onnx.helper.make_model(g)
+
+
+def test_triton_config_declares_each_tensor_without_the_batch_axis() -> None:
+    from nr3d_export.triton import triton_config
+
+    t = onnx.TensorProto
+    model = _graph(
+        [("images", t.UINT8, ["B", 2, 32, 48, 3]), ("state", t.FLOAT, ["B", 6])],
+        [("actions", t.FLOAT, ["B", 8, 6]), ("ok", t.BOOL, ["B"])],
+        init=True,  # an initializer listed among the inputs (older exporters): not a request tensor
+    )
+    cfg = triton_config(model, "arm", max_batch_size=4)
+    assert 'name: "arm"' in cfg and "max_batch_size: 4" in cfg and "kind: KIND_CPU" in cfg
+    entries = [e.split("\n") for e in cfg.split("{\n    name: ")[1:]]
+    got = {e[0].strip('"'): (e[1].split(": ")[1], e[2].split(": ")[1]) for e in entries}
+    assert got == {
+        "images": ("TYPE_UINT8", "[ 2, 32, 48, 3 ]"),
+        "state": ("TYPE_FP32", "[ 6 ]"),
+        "actions": ("TYPE_FP32", "[ 8, 6 ]"),
+        "ok": ("TYPE_BOOL", "[  ]"),
+    }
+
+
+@pytest.mark.parametrize(
+    ("inputs", "match"),
+    [
+        ([("images", onnx.TensorProto.UINT8, [1, 2, 3])], "no dynamic batch axis"),
+        ([("images", onnx.TensorProto.UINT8, [])], "no dynamic batch axis"),
+        ([("images", onnx.TensorProto.DOUBLE, ["B", 2])], "unsupported element type"),
+    ],
+)
+def test_triton_config_refuses_graphs_triton_cannot_batch(inputs: list, match: str) -> None:
+    from nr3d_export.triton import triton_config
+
+    from nr3d_serve.errors import ExportError
+
+    model = _graph(inputs, [("actions", onnx.TensorProto.FLOAT, ["B", 8, 6])])
+    with pytest.raises(ExportError, match=match):
+        triton_config(model, "arm")
+
+
+def test_triton_target_refuses_bad_names_batches_and_entries_it_did_not_write(tmp_path: Path) -> None:
+    from nr3d_export.triton import check_triton_target
+
+    for name in (".", "..", "a/b", ""):
+        with pytest.raises(ConfigError, match="Triton model name"):
+            check_triton_target(tmp_path, name)
+    with pytest.raises(ConfigError, match="max_batch_size must be >= 1"):
+        check_triton_target(tmp_path, "arm", max_batch_size=0)
+    entry = tmp_path / "arm"
+    (entry / "1").mkdir(parents=True)
+    (entry / "config.pbtxt").write_text("")
+    check_triton_target(tmp_path, "arm")  # an entry like the one the exporter writes
+    (entry / "2").write_text("a file, not a version directory")
+    with pytest.raises(ConfigError, match=r"holds \['2'\]"):
+        check_triton_target(tmp_path, "arm")
+    (entry / "2").unlink()
+    (entry / "3").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    (tmp_path / "elsewhere").mkdir()
+    with pytest.raises(ConfigError, match=r"holds \['3'\]"):
+        check_triton_target(tmp_path, "arm")
+    (tmp_path / "linked").symlink_to(entry, target_is_directory=True)  # replacing it would follow the link
+    with pytest.raises(ConfigError, match="is not a directory"):
+        check_triton_target(tmp_path, "linked")
+
+
+def _identity_session() -> ort.InferenceSession:
+    """onnxruntime answering its input ``x`` as ``actions``: a graph whose error against torch the test sets."""
+    from nr3d_export.onnx_verify import make_session
+
+    vi = onnx.helper.make_tensor_value_info
+    g = onnx.helper.make_graph(
+        [onnx.helper.make_node("Identity", ["x"], ["actions"])],
+        "identity",
+        [vi("x", onnx.TensorProto.FLOAT, ["B", 1, 2])],
+        [vi("actions", onnx.TensorProto.FLOAT, ["B", 1, 2])],
+    )
+    return make_session(onnx.helper.make_model(g, opset_imports=[onnx.helper.make_opsetid("", 17)]))
+
+
+def test_parity_reports_every_way_onnxruntime_and_torch_can_disagree() -> None:
+    """On a graph answering exactly what it is fed: a thresholded binary dim that flips, torch answering NaN,
+    onnxruntime answering NaN in a binary dim, each fails the report; a flip where torch's p is at the
+    threshold does not."""
+    from nr3d_export.onnx_verify import parity
+
+    from nr3d_serve.errors import ExportError
+
+    kinds = ("continuous", "binary")
+    sess = _identity_session()
+
+    def report(got: list[float], ref: list[float], ref_p: list[float] | None = None, **kw):
+        feeds = {"x": np.array([[got]], np.float32)}
+        p = None if ref_p is None else np.array([[ref_p]], np.float32)
+        fn = lambda f: (np.array([[ref]], np.float32), p)  # noqa: E731
+        return parity(sess, None if ref_p is None else sess, fn, [feeds], kinds, "random", **kw)
+
+    assert report([0.5, 1.0], [0.5, 1.0]).ok
+    flipped = report([0.5, 1.0], [0.5, 0.0])  # no probability twin: compared thresholded
+    assert not flipped.ok and flipped.binary_mismatches == 1 and flipped.violations == 0, flipped
+    torch_nan = report([0.5, 1.0], [float("nan"), 1.0])
+    assert not torch_nan.ok and torch_nan.violations == 1, torch_nan
+    ort_nan = report([0.5, float("nan")], [0.5, 1.0])
+    assert not ort_nan.ok and ort_nan.max_abs_error == float("inf"), ort_nan
+    # with the twin, binary dims compare as probabilities: a flip is excused only where torch's p is at 0.5
+    assert report([0.5, 0.50005], [0.5, 0.0], [0.5, 0.5]).ok
+    far = report([0.5, 1.0], [0.5, 0.0], [0.5, 0.2])
+    assert far.binary_mismatches == 1 and not far.ok, far
+    for bad in ([0.5, 1.0], [float("nan"), 1.0], [1.0]):
+        with pytest.raises(ExportError, match="tol_scale must be 2 finite numbers >= 1"):
+            report([0.5, 1.0], [0.5, 1.0], tol_scale=np.array(bad))
+    with pytest.raises(ExportError, match="no samples"):
+        parity(sess, None, lambda f: (f["x"], None), [], kinds, "random")
+
+
+def test_the_parity_scale_and_the_samplers_sensitivity_excuse_nothing_they_should_not() -> None:
+    from nr3d_export.onnx_verify import parity_scale
+
+    # a negative scale (a flipped axis: std is positive, half a range need not be) bounds by its size
+    np.testing.assert_array_equal(parity_scale([-30.0, float("nan")], ("continuous", "continuous")), [30, 1])
+    # a nudge that makes torch's sampler answer NaN or inf says nothing about rounding: it allows nothing
+    noisy = {"noise": np.zeros((1, 3), np.float32)}
+    sens = sampler_sensitivity(
+        lambda f: np.array([np.nan, np.inf, 1.0]), noisy, np.zeros(3), np.random.default_rng(0)
+    )
+    np.testing.assert_array_equal(sens, [0.0, 0.0, 1.0])
+    assert not sampler_sensitivity(
+        lambda f: np.ones(3), {}, np.zeros(3), np.random.default_rng(0)
+    ).any()  # ACT

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import json
+import logging
+import signal
+import socket
 import subprocess
 import sys
 import time
@@ -12,6 +16,7 @@ import urllib.request
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import cv2
 import httpx
@@ -20,9 +25,9 @@ import pytest
 from contract_model import reference_actions
 from serve_helpers import REPO, Server, load_json, metric_value, png_claiming, running_server
 
-from nr3d_serve.errors import InputError, TransportError
+from nr3d_serve.errors import ConfigError, InputError, Nr3dError, TransportError
 from nr3d_serve.protocol import EncodedImage, FrameMessage, decode_actions, encode_frame, now_ns
-from nr3d_serve.remote import HttpPolicy
+from nr3d_serve.remote import HttpPolicy, observation_to_frame
 from nr3d_serve.runtime import encode_image
 from nr3d_serve.spec import Observation, intrinsics_from_fov, scale_intrinsics
 
@@ -89,6 +94,8 @@ def test_health_ready_policy_docs(client: httpx.Client) -> None:
     doc = client.get("/openapi.json").json()
     body = doc["paths"]["/v1/act"]["post"]["requestBody"]["content"]
     assert {"front", "wrist", "state"} <= set(body["multipart/form-data"]["schema"]["properties"])
+    assert body["multipart/form-data"]["schema"]["required"] == ["front", "wrist", "state"]
+    assert metric_value(client.get("/metrics").text, "nr3d_model_loaded") == 1
 
 
 def test_act_multipart_answers_the_models_actions(client: httpx.Client, models: dict[str, Path]) -> None:
@@ -147,7 +154,22 @@ def test_act_octet_stream_frame_json_and_binary_replies(
     pol.close()
     assert all(c.sock is None for c in conns)
     assert pol.infer(obs).seq == 4  # and the client still works afterwards, on fresh connections
+    # a kept-alive connection dropped while idle (the server's keep-alive timeout): retried on a fresh one
+    pol._conn().sock.shutdown(socket.SHUT_RDWR)
+    assert pol.infer(obs).seq == 4
+    # a body over NR3D_MAX_BODY_BYTES is the caller's input (413), like 400/415/422
+    big = Observation({c: rgb(i, 300, 300) for i, c in enumerate(CAMS)}, obs.state, k)
+    with pytest.raises(InputError, match=r"\(413\)"):
+        pol.infer(big)
     pol.close()
+    stamp = observation_to_frame(obs, "r").stamp_ns  # an observation without a stamp is sent stamped now
+    assert abs(stamp - now_ns()) < 5 * 10**9
+    # the url's path prefixes every route (a service behind a reverse proxy): here it leads nowhere
+    with pytest.raises(TransportError, match="answered 404"):
+        _ = HttpPolicy(server_url(client) + "/behind/a/proxy").spec
+    assert HttpPolicy(server_url(client) + "/").spec.camera_names == CAMS
+    with pytest.raises(InputError, match="must look like"):
+        HttpPolicy("http://:8000")
 
 
 def server_url(client: httpx.Client) -> str:
@@ -355,6 +377,8 @@ def test_access_log_keeps_refusals_and_other_routes_but_not_answered_act_request
 ) -> None:
     assert client.post("/v1/act?probe=answered", **form(3)).status_code == 200
     assert client.post("/v1/act?probe=refused", **form(3, state=[1.0])).status_code == 422
+    malformed = {"content": b"\x00" * 40, "headers": {"Content-Type": "application/octet-stream"}}
+    assert client.post("/v1/act?probe=malformed", **malformed).status_code == 400
     assert client.get("/healthz?probe=health").status_code == 200
     deadline = time.monotonic() + 10
     while "/healthz?probe=health" not in server.log() and time.monotonic() < deadline:
@@ -362,6 +386,7 @@ def test_access_log_keeps_refusals_and_other_routes_but_not_answered_act_request
     log = server.log()
     assert '"GET /healthz?probe=health HTTP/1.1" 200' in log
     assert '"POST /v1/act?probe=refused HTTP/1.1" 422' in log
+    assert '"POST /v1/act?probe=malformed HTTP/1.1" 400' in log
     assert "probe=answered" not in log
 
 
@@ -390,7 +415,11 @@ def test_concurrent_requests_are_batched_and_each_gets_its_own_answer(
         if runs < reqs:
             break
     assert runs < reqs, "no batch of more than one request was seen in /metrics"
-    assert metric_value(after, "nr3d_stage_ms_count", stage="inference") > 0
+    for stage in ("decode", "queue", "inference", "total"):  # docs/serving.md's stages, each request once
+        assert metric_value(after, "nr3d_stage_ms_count", stage=stage) == metric_value(
+            after, "nr3d_requests_total", transport="http", outcome="ok"
+        ), stage
+    assert metric_value(after, "nr3d_batch_run_ms_count") == metric_value(after, "nr3d_batch_size_count")
 
 
 def test_schemathesis_finds_no_server_errors(server: Server) -> None:
@@ -514,6 +543,101 @@ def test_importing_and_starting_the_app_never_imports_torch(models: dict[str, Pa
     assert r.stdout.strip() == "False"
 
 
+def test_the_app_hands_its_settings_to_the_runtime_and_releases_everything_at_shutdown(
+    models: dict[str, Path],
+) -> None:
+    """In-process, the app's lifespan: every runtime setting reaches the runtime (NR3D_SEED draws the noise
+    this seed draws), the service is announced on Zenoh; on shutdown the announcement, the runtime, the
+    gauge and the access-log filter all go."""
+    from nr3d_serve.app import AnsweredActFilter, create_app
+    from nr3d_serve.process import free_port
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.settings import Settings
+    from nr3d_serve.zenoh_config import build_zenoh_config, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = Settings(
+        model=models["diffusion"],
+        threads=1,
+        seed=7,
+        max_batch=3,
+        batch_window_ms=4.0,
+        concurrent_runs=2,
+        max_image_pixels=5000,
+        jpeg_reduced_decode=False,
+        malloc_tuning=False,
+        zenoh_listen=endpoint,
+        instance="lifespan",
+    )
+    o = Observation(
+        {c: rgb(i, 32, 32) for i, c in enumerate(CAMS)}, np.zeros(6), {c: K(32, 32) for c in CAMS}
+    )
+    p7, p0 = OnnxPolicy(models["diffusion"], threads=1, seed=7), OnnxPolicy(models["diffusion"], threads=1)
+    try:
+        seeded, unseeded = p7.infer(o).actions, p0.infer(o).actions
+    finally:
+        p7.close()
+        p0.close()
+    assert not np.allclose(seeded, unseeded)
+    app = create_app(settings)
+    access = logging.getLogger("uvicorn.access")
+    robot = open_session(build_zenoh_config("peer", connect=endpoint))
+
+    def announced() -> list[str]:
+        return [str(r.ok.key_expr) for r in robot.liveliness().get("nr3d/service/*", timeout=1.0) if r.ok]
+
+    async def run() -> tuple[OnnxPolicy, Any]:
+        async with app.router.lifespan_context(app):
+            service = app.state.service
+            pol = service.policy
+            np.testing.assert_array_equal(pol.infer(o).actions, seeded)
+            b = pol._batcher
+            assert (b._max_batch, b._window_s, b._slots) == (3, 0.004, 2)
+            assert pol._sess.get_session_options().intra_op_num_threads == 1
+            assert (pol.max_image_pixels, pol.jpeg_reduced_decode) == (5000, False)
+            assert metric_value(service.metrics.render()[0].decode(), "nr3d_model_loaded") == 1
+            assert any(isinstance(f, AnsweredActFilter) for f in access.filters)
+            deadline = time.monotonic() + 10
+            while announced() != ["nr3d/service/lifespan"] and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert announced() == ["nr3d/service/lifespan"]
+            return pol, service
+        raise AssertionError("unreachable")
+
+    try:
+        pol, service = asyncio.run(run())
+        assert metric_value(service.metrics.render()[0].decode(), "nr3d_model_loaded") == 0
+        assert not any(isinstance(f, AnsweredActFilter) for f in access.filters)
+        assert service.zenoh is not None and not service.zenoh.up
+        with pytest.raises(Nr3dError, match="closed"):
+            pol.infer(o)
+        deadline = time.monotonic() + 5
+        while announced() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert announced() == []
+    finally:
+        robot.close()
+
+
+def test_a_provider_this_install_lacks_stops_the_app_naming_it(models: dict[str, Path]) -> None:
+    import onnxruntime as ort
+
+    from nr3d_serve.app import create_app
+    from nr3d_serve.settings import Settings
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    settings = Settings(model=models["act"], providers=["CUDAExecutionProvider"], zenoh_enabled=False)
+    app = create_app(settings)
+
+    async def run() -> None:
+        async with app.router.lifespan_context(app):
+            pass
+
+    with pytest.raises(ConfigError, match="CUDAExecutionProvider"):
+        asyncio.run(run())
+
+
 def test_remote_clients_stay_light() -> None:
     # the robot side imports remote.py: no onnxruntime, no torch, and encoding a frame keeps it that way
     code = (
@@ -528,6 +652,25 @@ def test_remote_clients_stay_light() -> None:
     assert r.stdout.strip() == "[]"
 
 
+def test_clean_env_keeps_the_callers_nr3d_settings_out(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from nr3d_serve.process import ServiceProcess
+
+    monkeypatch.setenv("NR3D_API_TOKEN", "the-operators")
+    monkeypatch.setenv("NR3D_MAX_BATCH", "2")
+    kept = ServiceProcess(log_path=tmp_path / "a.log", env={"NR3D_SEED": "3"})
+    clean = ServiceProcess(log_path=tmp_path / "b.log", env={"NR3D_SEED": "3"}, clean_env=True)
+    assert kept.env["NR3D_API_TOKEN"] == "the-operators" and kept.env["NR3D_MAX_BATCH"] == "2"
+    assert {k for k in clean.env if k.startswith("NR3D_")} == {
+        "NR3D_ZENOH_MODE",
+        "NR3D_ZENOH_LISTEN",
+        "NR3D_THREADS",
+        "NR3D_SEED",
+    }
+    assert clean.env["NR3D_ZENOH_LISTEN"] == clean.endpoint and clean.env["PATH"] == kept.env["PATH"]
+
+
 @pytest.mark.parametrize("way", ["start", "launch_then_wait", "no_retries"])
 def test_a_port_taken_before_the_first_start_is_replaced(
     models: dict[str, Path], tmp_path: Path, way: str
@@ -539,7 +682,9 @@ def test_a_port_taken_before_the_first_start_is_replaced(
 
     from nr3d_serve.process import ServiceProcess
 
-    svc = ServiceProcess(models["act"], log_path=tmp_path / "svc.log", env={"NR3D_ZENOH_ENABLED": "false"})
+    zenoh_on = way == "start"  # with Zenoh on, the retry's new endpoint is the one the service listens on
+    env = {"NR3D_ZENOH_ENABLED": str(zenoh_on).lower(), "NR3D_INSTANCE": "retried"}
+    svc = ServiceProcess(models["act"], log_path=tmp_path / "svc.log", env=env)
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", 0))
         holder.listen()
@@ -558,6 +703,30 @@ def test_a_port_taken_before_the_first_start_is_replaced(
                 svc.wait_ready()
             assert svc.http_port != taken and svc.get_json("/healthz")
             assert "address already in use" in svc.log_path.read_text().lower()  # the first try hit it
+            if zenoh_on:
+                from nr3d_serve.zenoh_config import build_zenoh_config, open_session
+
+                robot = open_session(build_zenoh_config("peer", connect=svc.endpoint))
+                try:
+                    deadline, keys = time.monotonic() + 10, []
+                    while not keys and time.monotonic() < deadline:
+                        keys = [
+                            str(r.ok.key_expr) for r in robot.liveliness().get("nr3d/service/*", timeout=1.0)
+                        ]
+                    assert keys == ["nr3d/service/retried"]
+                finally:
+                    robot.close()
+            # SIGTERM, uvicorn's graceful shutdown (which re-raises the signal once done), never SIGKILL
+            assert svc.stop() in (0, -signal.SIGTERM)
+            if way == "start":  # once ready, a restart keeps its endpoints (robots reconnect to them)
+                url = svc.url
+                with socket.socket() as squatter:
+                    squatter.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    squatter.bind(("127.0.0.1", svc.http_port))
+                    squatter.listen()
+                    with pytest.raises(TransportError, match="exited"):
+                        svc.start()
+                assert svc.url == url
         finally:
             svc.stop()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import struct
 import time
@@ -648,6 +649,50 @@ def test_settings_are_validated_with_the_variable_named(
             Settings().model_path()
 
 
+@pytest.mark.parametrize(
+    ("var", "value", "match"),
+    [
+        ("NR3D_ROBOTS", " , ", "at least one robot id"),  # serving no robot at all is no service
+        ("NR3D_ROBOTS", "arm1,arm/2", "robot id 'arm/2'"),
+        ("NR3D_INSTANCE", "svc/1", "instance 'svc/1'"),  # would be the token nr3d/service/svc/1
+        ("NR3D_MAX_FRAME_AGE_MS", "-1", "greater than or equal to 0"),  # not a silent "check off"
+        ("NR3D_THREADS", "-1", "greater than or equal to 0"),
+        ("NR3D_PROVIDERS", " , ", "at least one onnxruntime execution provider"),
+        ("NR3D_PROVIDERS", "CUDAExecutionProvider2", "is not an onnxruntime execution provider name"),
+        ("NR3D_ZENOH_CONFIG", "/nonexistent/z.json5", "no such file"),
+    ],
+)
+def test_each_bad_setting_is_refused_naming_its_variable(
+    monkeypatch: pytest.MonkeyPatch, var: str, value: str, match: str
+) -> None:
+    monkeypatch.setenv(var, value)
+    with pytest.raises(ConfigError, match=rf"{var}: .*{match}"):
+        load_settings()
+
+
+@pytest.mark.parametrize("field", ["instance", "robots"])
+def test_an_id_with_a_trailing_newline_is_refused_in_code_too(field: str) -> None:
+    """Settings built in code are not stripped as variables are: "arm1\\n" is no id (it would be the Zenoh key
+    nr3d/arm1\\n/frame), though a regex ending in "$" matches it."""
+    value = "arm1\n" if field == "instance" else ["arm1", "arm2\n"]
+    with pytest.raises(ValueError, match="may only use letters, digits"):
+        Settings(**{field: value})
+
+
+def test_the_defaults_are_the_documented_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/serving.md's settings table: what a service started with no NR3D_* variable does."""
+    for k in [k for k in os.environ if k.startswith("NR3D_")]:
+        monkeypatch.delenv(k)
+    s = Settings()
+    assert (s.model, s.threads, s.seed, s.providers) == (None, 0, 0, ["CPUExecutionProvider"])
+    assert (s.max_batch, s.batch_window_ms, s.concurrent_runs) == (8, 1.0, 1)
+    assert (s.max_body_bytes, s.max_image_pixels, s.max_frame_age_ms) == (16 << 20, 4096 * 4096, 500.0)
+    assert s.jpeg_reduced_decode and s.malloc_tuning and not s.access_log_act and s.token() is None
+    assert (s.zenoh_enabled, s.zenoh_mode, s.zenoh_listen, s.zenoh_connect) == (True, "peer", [], [])
+    assert (s.zenoh_config, s.zenoh_multicast, s.robots, s.zenoh_workers) == (None, False, ["*"], 16)
+    assert s.instance.endswith(f"-{os.getpid()}")
+
+
 class OnnxPolicyCtx:
     def __init__(self, path: Path, **kw: object) -> None:
         self.pol = OnnxPolicy(path, **{"threads": 1, **kw})  # type: ignore[arg-type]
@@ -679,10 +724,36 @@ def test_full_range_int8_weights_warn_only_on_x86_cpus_without_vnni() -> None:
         "int8": {"recipe": {**FULL_RANGE_INT8["int8"]["recipe"], "reduce_range": True}},
     }
     assert int8_saturation_warning(seven_bit, no_vnni) is None  # the exporter's default
+    assert int8_saturation_warning(FULL_RANGE_INT8, {**no_vnni, "amx": True}) is None  # AMX-INT8 is exact too
+    s8 = {**FULL_RANGE_INT8, "int8": {"recipe": {**FULL_RANGE_INT8["int8"]["recipe"], "activation": "s8"}}}
+    assert int8_saturation_warning(s8, no_vnni) is None  # s8s8 kernels do not saturate this way
+    unknown = {**FULL_RANGE_INT8, "int8": {"recipe": {"name": "r", "activation": "u8"}}}
+    assert int8_saturation_warning(unknown, no_vnni) is None  # no reduce_range recorded: 7-bit, the default
     assert int8_saturation_warning({}, no_vnni) is None  # fp32 models
     # the fp32 file of an export with --int8 carries the int8 figures too, but its weights are fp32
     fp32_of_int8 = {k: v for k, v in FULL_RANGE_INT8.items() if k != "quantized"}
     assert int8_saturation_warning(fp32_of_int8, no_vnni) is None
+
+
+@pytest.mark.parametrize(
+    ("flags", "vnni", "amx"),
+    [
+        ("fpu sse avx2", False, False),
+        ("fpu avx2 avx512_vnni", True, False),
+        ("fpu avx2 avx_vnni", True, False),
+        ("fpu avx512f amx_bf16 amx_int8 amx_tile", False, True),
+        ("fpu avx512f amx_bf16 amx_tile", False, False),  # AMX without its int8 part
+    ],
+)
+def test_the_cpus_int8_instructions_are_read_from_cpuinfo(
+    tmp_path: Path, flags: str, vnni: bool, amx: bool
+) -> None:
+    info = tmp_path / "cpuinfo"
+    cpu = "processor\t: {i}\nmodel name\t: Test CPU @ 2.00GHz\nflags\t\t: {f}\n\n"
+    info.write_text(cpu.format(i=0, f=flags) + cpu.format(i=1, f=flags))
+    assert cpu_int8_support(info) == {"cpu": "Test CPU @ 2.00GHz", "vnni": vnni, "amx": amx}
+    fallback = platform.processor() or platform.machine()  # no cpuinfo (not Linux): nothing is assumed
+    assert cpu_int8_support(tmp_path / "absent") == {"cpu": fallback, "vnni": False, "amx": False}
 
 
 def test_the_shipped_default_model_loads_without_warnings() -> None:

@@ -113,7 +113,7 @@ def test_many_robots_at_once_each_get_their_answer(session: zenoh.Session) -> No
             np.testing.assert_allclose(a, single[i], rtol=1e-5, atol=1e-5)
 
 
-def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> None:
+def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session, server: Server) -> None:
     got: list[bytes] = []
     done = threading.Event()
 
@@ -125,6 +125,7 @@ def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> N
     sub = session.declare_subscriber("nr3d/armf/actions", on_actions)
     pub = session.declare_publisher("nr3d/armf/frame")
     answered_once(session, "armf", got)
+    before = metric_value(server.metrics(), "nr3d_frames_superseded_total")
     frames = [frame(4, seq) for seq in range(50)]
     for f in frames:  # a burst: the service may skip frames but must answer the newest
         pub.put(f)
@@ -133,6 +134,9 @@ def test_frames_topic_publishes_actions_newest_wins(session: zenoh.Session) -> N
     seqs = [s for s in seqs if s >= 0]  # not the warm-up's
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs) and seqs[-1] == 49
     assert 1 <= len(seqs) <= 50
+    # every frame of the burst not answered was replaced by a newer one, and counted (a warm-up frame may be too)
+    superseded = metric_value(server.metrics(), "nr3d_frames_superseded_total") - before
+    assert superseded in (50 - len(seqs), 51 - len(seqs)), (superseded, len(seqs))
     sub.undeclare()
     pub.undeclare()
 
@@ -216,8 +220,14 @@ def test_no_service_is_a_transport_error_not_a_hang() -> None:
     try:
         with pytest.raises(TransportError, match="no answer on nr3d/x/act"):
             ZenohPolicy(lonely, "x", timeout=0.5).infer(obs(0))
-        with pytest.raises(InputError, match="one non-empty key segment"):
-            ZenohPolicy(lonely, "a/b")
+        for bad in ("a/b", "*", "arm*", ""):
+            with pytest.raises(InputError, match="one non-empty key segment"):
+                ZenohPolicy(lonely, bad)
+        ZenohPolicy(lonely, "x").close()  # a shared session is the caller's: left open
+        assert not lonely.is_closed()
+        owned = ZenohPolicy(build_zenoh_config("peer"), "x")  # a session it opened is its own: closed
+        owned.close()
+        assert owned.session.is_closed()
     finally:
         lonely.close()
 
