@@ -6,6 +6,8 @@ service with a :class:`ConfigError` naming the variable, the value given and wha
 
 from __future__ import annotations
 
+import difflib
+import logging
 import os
 import re
 import socket
@@ -17,6 +19,8 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from nr3d_serve.errors import ConfigError
 from nr3d_serve.zenoh_config import split_endpoints
+
+log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
 ROBOT_ID_RE = re.compile(r"[A-Za-z0-9_\-.]+")  # always fullmatch: re.match with "$" lets "arm1\n" through
@@ -202,8 +206,24 @@ class Settings(BaseSettings):
         return self.api_token.get_secret_value() if self.api_token is not None else None
 
 
+def unknown_variables(environ: dict[str, str] | None = None) -> list[str]:
+    """The ``NR3D_*`` variables set in ``environ`` (default: this process's) that no setting reads, each with
+    the setting it most likely meant: pydantic-settings ignores them, so a typo would silently keep a default."""
+    env = os.environ if environ is None else environ
+    known = [f"NR3D_{name.upper()}" for name in Settings.model_fields]
+    out = []
+    for var in sorted(k for k in env if k.upper().startswith("NR3D_") and k.upper() not in known):
+        close = difflib.get_close_matches(var.upper(), known, n=1)
+        out.append(f"{var} (did you mean {close[0]}?)" if close else var)
+    return out
+
+
 def load_settings(**overrides: Any) -> Settings:
-    """Settings from the environment (and ``overrides``), with pydantic's errors turned into one ConfigError."""
+    """Settings from the environment (and ``overrides``), with pydantic's errors turned into one ConfigError;
+    ``NR3D_*`` variables that no setting reads are logged as a warning, naming the likely one."""
+    unknown = unknown_variables()
+    if unknown:
+        log.warning("ignoring NR3D_* variables no setting reads: %s", ", ".join(unknown))
     try:
         return Settings(**overrides)
     except ValidationError as e:

@@ -679,6 +679,21 @@ def test_an_id_with_a_trailing_newline_is_refused_in_code_too(field: str) -> Non
         Settings(**{field: value})
 
 
+def test_a_misspelt_variable_is_named_in_a_warning_with_the_setting_it_meant(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """pydantic-settings ignores NR3D_MAX_BACH: the service would run with max_batch 8 and say nothing."""
+    monkeypatch.setenv("NR3D_MAX_BACH", "2")
+    monkeypatch.setenv("NR3D_SEED", "3")
+    monkeypatch.setenv("nr3d_threads", "1")  # read: variable names are not case-sensitive
+    with caplog.at_level("WARNING", logger="nr3d_serve.settings"):
+        s = load_settings()
+    assert (s.max_batch, s.seed, s.threads) == (8, 3, 1)
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "nr3d_serve.settings"]
+    assert "NR3D_MAX_BACH (did you mean NR3D_MAX_BATCH?)" in warning
+    assert "NR3D_SEED" not in warning and "threads" not in warning
+
+
 def test_the_defaults_are_the_documented_ones(monkeypatch: pytest.MonkeyPatch) -> None:
     """docs/serving.md's settings table: what a service started with no NR3D_* variable does."""
     for k in [k for k in os.environ if k.startswith("NR3D_")]:
