@@ -72,6 +72,8 @@ class ExportOptions:
     triton: Path | None = None  # model repository root
     triton_name: str | None = None
     triton_max_batch: int = 8
+    # how long Triton's dynamic batcher holds a request to gather a batch: 2 ms is 6 % of a 30 Hz control tick
+    triton_queue_delay_us: int = 2000
     threads: int = 1  # onnxruntime / torch threads for verification and the int8 timing
 
     def __post_init__(self) -> None:
@@ -83,6 +85,11 @@ class ExportOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or v < (0 if name == "random_samples" else 1):
                 raise ConfigError(f"export option {name} must be a positive integer, got {v!r}")
+        v = self.triton_queue_delay_us
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 1_000_000:
+            raise ConfigError(
+                f"--triton-queue-delay-us must be an integer from 0 (no waiting) to 1000000 (1 s), got {v!r}"
+            )
         if self.verify and self.random_samples == 0 and self.data is None:
             raise ConfigError(
                 "--random-samples 0 without --data leaves no parity check to verify the export with; give"
@@ -526,7 +533,12 @@ def export_policy(
         name = _triton_name(out_path, opts)
         triton_entry = (
             Path(opts.triton) / name,
-            triton_files(fp32_bytes, name, max_batch_size=opts.triton_max_batch),
+            triton_files(
+                fp32_bytes,
+                name,
+                max_batch_size=opts.triton_max_batch,
+                max_queue_delay_us=opts.triton_queue_delay_us,
+            ),
         )
     # all or nothing: no fp32 file without the int8 file or the Triton entry that was asked for, and a failure
     # (a full disk, a path that changed since the check) keeps the previous export at these paths
@@ -689,6 +701,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--triton-name", help="model name in the Triton repository (default: output file stem)")
     p.add_argument("--max-batch", type=int, default=8, help="Triton max_batch_size (default 8)")
+    p.add_argument(
+        "--triton-queue-delay-us",
+        type=int,
+        default=2000,
+        help="Triton dynamic batching: how long a request may wait to be batched, in µs (default 2000)",
+    )
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     p.add_argument(
         "--threads", type=int, default=1, help="threads for verification and int8 timing (default 1)"
@@ -714,6 +732,7 @@ def main(argv: list[str] | None = None) -> int:
             triton=args.triton,
             triton_name=args.triton_name,
             triton_max_batch=args.max_batch,
+            triton_queue_delay_us=args.triton_queue_delay_us,
             threads=args.threads,
         )
         export_checkpoint(args.checkpoint, args.output, opts)

@@ -100,19 +100,36 @@ def check_triton_target(root: str | Path, name: str, max_batch_size: int = 8) ->
 
 
 def triton_files(
-    model_bytes: bytes, name: str, *, max_batch_size: int = 8, version: int = 1
+    model_bytes: bytes,
+    name: str,
+    *,
+    max_batch_size: int = 8,
+    max_queue_delay_us: int = 2000,
+    version: int = 1,
 ) -> dict[str, bytes]:
     """The repository entry's files, relative to ``root/name``: ``config.pbtxt`` and ``<version>/model.onnx``."""
-    config = triton_config(onnx.load_from_string(model_bytes), name, max_batch_size)
+    config = triton_config(onnx.load_from_string(model_bytes), name, max_batch_size, max_queue_delay_us)
     return {"config.pbtxt": config.encode(), f"{version}/model.onnx": model_bytes}
 
 
 def write_triton_repository(
-    root: str | Path, name: str, model_bytes: bytes, *, max_batch_size: int = 8, version: int = 1
+    root: str | Path,
+    name: str,
+    model_bytes: bytes,
+    *,
+    max_batch_size: int = 8,
+    max_queue_delay_us: int = 2000,
+    version: int = 1,
 ) -> Path:
     """Write ``root/name/{config.pbtxt, <version>/model.onnx}``, replacing an existing ``root/name``."""
     check_triton_target(root, name, max_batch_size)
-    files = triton_files(model_bytes, name, max_batch_size=max_batch_size, version=version)
+    files = triton_files(
+        model_bytes,
+        name,
+        max_batch_size=max_batch_size,
+        max_queue_delay_us=max_queue_delay_us,
+        version=version,
+    )
     target = Path(root) / name
     with StagedFiles() as staged:
         staged.add_dir(target, files)

@@ -1219,6 +1219,23 @@ def test_real_robot_maps_actions_and_state_by_joint_name(camera_video):
             robot.send_target(np.zeros(7))
         assert robot.bridge.mode == "estopped"
         assert all(bank.status(n) == mit.STATUS_DISABLED for n in NAMES)
+        # a control cycle that fails with an error the bridge does not handle itself (a bug, a backend
+        # raising outside python-can's errors) stops the arm too, latched: nothing else would tick it
+        robot.bridge.reset()
+        robot.send_target(target)
+        robot.tick()
+        assert robot.bridge.mode == "tracking"
+        assert all(bank.status(n) == mit.STATUS_ENABLED for n in NAMES)
+
+        def broken_check(feedback: object) -> None:
+            raise RuntimeError("feedback check failed")
+
+        robot.bridge._check = broken_check
+        with pytest.raises(RuntimeError, match="feedback check failed"):
+            robot.tick()
+        assert robot.bridge.mode == "estopped"
+        assert all(bank.status(n) == mit.STATUS_DISABLED for n in NAMES)
+        assert robot.bridge.set_target(target) is False  # latched until reset
     finally:
         robot.close()
     with pytest.raises(ConfigError, match=r"actions .* are not the arm's joints"):

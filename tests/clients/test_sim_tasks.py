@@ -17,7 +17,15 @@ from nr3d_clients.sim.arm_model import (
 from nr3d_clients.sim.env import KochSim, PDTorqueSource
 from nr3d_clients.sim.expert import IKSolver, jaw_yaw_for, top_down_rotation
 from nr3d_clients.sim.recorder import PDDrive, run_expert_episode
-from nr3d_clients.sim.tasks import EVAL_SEED_OFFSET, TASKS, arm_azimuth, episode_seed, get_task
+from nr3d_clients.sim.tasks import (
+    EVAL_SEED_OFFSET,
+    TASKS,
+    TOUCH_DIST,
+    _gripper_touches,
+    arm_azimuth,
+    episode_seed,
+    get_task,
+)
 
 from nr3d_serve.errors import ConfigError
 
@@ -287,3 +295,25 @@ def test_place_in_bin_needs_the_eraser_inside_below_the_rim_and_let_go(sims):
         sim, "place_in_bin", {"eraser": bin_pos + np.array([0.0, 0.0, BIN_HEIGHT + 0.03])}
     )  # above it
     assert not _judge(sim, "place_in_bin", {"eraser": inside}, _closed_on(sim, inside))  # still held
+
+
+def test_a_touch_is_contact_with_the_gripper_or_the_tool_point_within_two_cm(sims):
+    """Either alone counts: open jaws around the cube's top (no contact, the tool point 1.9 cm from its centre),
+    or a jaw against its side (the tool point 3 cm off); open jaws a little higher (neither) do not."""
+    sim = sims["touch_cube"]
+    sim.reset("touch_cube", 3)
+    cube = np.array([0.0, 0.15, CUBE_HALF])
+
+    def judged(offset: list[float]) -> tuple[bool, float, bool]:
+        q = _closed_on(sim, cube + np.array(offset))
+        q[5] = GRIPPER_OPEN
+        ok = _judge(sim, "touch_cube", {"cube": cube}, q)
+        dist = float(np.linalg.norm(sim.tool_position() - sim.object_pose("cube")[0]))
+        return ok, dist, _gripper_touches(sim, "cube")
+
+    ok, dist, contact = judged([0.0, 0.0, 0.019])
+    assert dist < TOUCH_DIST and not contact and ok  # by distance alone
+    ok, dist, contact = judged([0.03, 0.0, 0.01])
+    assert dist > TOUCH_DIST and contact and ok  # by contact alone
+    ok, dist, contact = judged([0.0, 0.0, 0.025])
+    assert dist > TOUCH_DIST and not contact and not ok  # neither

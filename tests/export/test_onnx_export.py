@@ -362,7 +362,7 @@ def test_int8_ops_keeps_the_other_operator_types_in_fp32(
     assert not (tmp_path / "bad.onnx").exists()
 
 
-def test_triton_repository(checkpoint: Path, tmp_path: Path) -> None:
+def test_triton_repository(checkpoint: Path, tmp_path: Path, capsys) -> None:
     rc = main([str(checkpoint), "--no-verify", "--triton", str(tmp_path / "repo"), "--triton-name", "arm"])
     assert rc == 0
     cfg = (tmp_path / "repo" / "arm" / "config.pbtxt").read_text()
@@ -372,6 +372,17 @@ def test_triton_repository(checkpoint: Path, tmp_path: Path) -> None:
     spec = read_spec(tmp_path / "c.onnx")
     assert f"dims: [ {spec.chunk_size}, {spec.action_dim} ]" in cfg  # the chunk axis is declared, not -1
     assert (tmp_path / "repo/arm/1/model.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()
+    assert "max_batch_size: 8\n" in cfg and "max_queue_delay_microseconds: 2000\n" in cfg  # the defaults
+    # the batching window and size are the user's to set; a window out of range is refused, nothing written
+    args = [str(checkpoint), "--no-verify", "--triton", str(tmp_path / "repo"), "--triton-name", "arm"]
+    assert main([*args, "--max-batch", "4", "--triton-queue-delay-us", "0"]) == 0
+    cfg = (tmp_path / "repo" / "arm" / "config.pbtxt").read_text()
+    assert "max_batch_size: 4\n" in cfg and "max_queue_delay_microseconds: 0\n" in cfg
+    before = _tree(tmp_path)
+    for bad in ("-1", "1000001"):
+        assert main([*args, "-o", str(tmp_path / "other.onnx"), "--triton-queue-delay-us", bad]) == 2
+        assert "--triton-queue-delay-us must be an integer from 0" in capsys.readouterr().err
+    assert _tree(tmp_path) == before
 
 
 def _tree(root: Path) -> dict[str, bytes | None]:

@@ -318,6 +318,64 @@ def test_queries_queued_when_the_service_stops_are_answered_unavailable(
     assert len(errors) >= 3 and all(e.code == "unavailable" for e in errors), errors
 
 
+def test_frames_queued_when_the_service_stops_are_dropped_not_inferred(
+    models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Frames streamed by several robots wait behind the one worker; stopping the service finishes the frame in
+    flight and drops the rest (a frame has no querier waiting on a reply): shutdown does not run the model
+    once per queued robot, and nothing is inferred after close() began."""
+    from nr3d_serve import zenoh_node
+    from nr3d_serve.metrics import Metrics
+    from nr3d_serve.process import free_port
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.settings import load_settings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = load_settings(
+        model=str(models["act"]),
+        zenoh_listen=endpoint,
+        zenoh_workers=1,
+        instance="drain-frames",
+        max_frame_age_ms=10000,
+    )
+    pol = OnnxPolicy(models["act"], threads=1)
+    node = zenoh_node.ZenohNode(pol, settings, Metrics())
+    real, started = node.process, []
+
+    def slow(robot: str, payload: bytes, kind: str) -> bytes:  # a slow model
+        started.append((robot, node._closing.is_set()))
+        time.sleep(0.5)
+        return real(robot, payload, kind)
+
+    monkeypatch.setattr(node, "process", slow)
+    node.start()
+    client = open_session(build_zenoh_config("peer", connect=[endpoint]))
+    try:
+        deadline = time.monotonic() + 10
+        while (
+            not list(client.liveliness().get("nr3d/service/drain-frames", timeout=1.0))
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.1)
+        robots = [f"r{i}" for i in range(6)]
+        for i, r in enumerate(robots):  # one frame each, then a newer one for the first robot
+            client.put(f"nr3d/{r}/frame", frame(5, i))
+        client.put(f"nr3d/{robots[0]}/frame", frame(5, 6))
+
+        def arrived() -> float:
+            return metric_value(node.metrics.render()[0].decode(), "nr3d_zenoh_messages_total", kind="frame")
+
+        while arrived() < 7 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert arrived() == 7 and started, "the frames did not reach the service"
+        node.close()
+    finally:
+        client.close()
+        pol.close()
+    assert all(not closing for _, closing in started), started  # none begun once close() had
+    assert len(started) <= 2, started  # the one in flight (and at most one that began just before close)
+
+
 def test_the_request_path_enforces_the_body_limit_and_counts_each_outcome(models: dict[str, Path]) -> None:
     """What ``nr3d/<r>/act`` and ``nr3d/<r>/frame`` share (``ZenohNode.process``): a message over
     NR3D_MAX_BODY_BYTES is refused unread like on HTTP, answers and refusals are counted by outcome, and a
