@@ -955,46 +955,54 @@ def summed_split(splits: Sequence[tuple[int, int, float]]) -> tuple[int, int, fl
 
 def one_camera_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> list[str]:
     """The one-camera pair (fused and 2D-only, front camera alone) of every tree that trained both for a task,
-    with their paired split on the same eval layouts; per task pooled over the trees (training seeds), and the
-    mean over the tasks with every pair's split summed; nothing where no tree trained the pair."""
-    rows, per_task = [], {}
+    with their paired split on the same eval layouts; per task and training length pooled over the trees
+    (training seeds), and per training length the mean over the tasks with every pair's split summed; nothing
+    where no tree trained the pair. Pairs trained for different numbers of steps are never pooled together."""
+    rows: list[str] = []
+    per_steps: dict[int, dict[str, tuple[float, float, list[tuple[int, int, float]]]]] = {}
     for t in TASKS:
-        pairs = []
+        groups: dict[int, list[tuple[Path, dict[str, Any], dict[str, Any]]]] = {}
         for tree, res in trees.items():
             a, b = res.get((t, ONE_CAMERA[0])), res.get((t, ONE_CAMERA[1]))
-            if a is None or b is None:
-                continue
-            pairs.append((a, b))
-            vls = " / ".join(f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in ONE_CAMERA))
-            rows.append(
-                f"| {t} | {train_seed(tree, t)} | {trained_steps(tree, t, ONE_CAMERA[0]) or '?'} | {fmt(a)} |"
-                f" {fmt(b)} | {a['success_rate'] - b['success_rate']:+.2f} |"
-                f" {split_cell(exact_mcnemar(a, b)) or '–'} | {vls} |"
-            )
-        if not pairs:
-            continue
-        a, b = pooled([x[0] for x in pairs]), pooled([x[1] for x in pairs])
-        splits = [m for m in (exact_mcnemar(*x) for x in pairs) if m]
-        per_task[t] = a["success_rate"], b["success_rate"], splits
-        if len(pairs) > 1:
-            rows.append(
-                f"| {t} | **pooled** | | {fmt(a)} | {fmt(b)} | {a['success_rate'] - b['success_rate']:+.2f}"
-                f" (z ≈ {two_proportion_z(a, b):.1f}) | {split_cell(summed_split(splits)) or '–'} | |"
-            )
+            if a is not None and b is not None:
+                groups.setdefault(trained_steps(tree, t, ONE_CAMERA[0]) or 0, []).append((tree, a, b))
+        for steps in sorted(groups):
+            pairs = groups[steps]
+            for tree, a, b in pairs:
+                vls = " / ".join(
+                    f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in ONE_CAMERA)
+                )
+                rows.append(
+                    f"| {t} | {train_seed(tree, t)} | {steps or '?'} | {fmt(a)} |"
+                    f" {fmt(b)} | {a['success_rate'] - b['success_rate']:+.2f} |"
+                    f" {split_cell(exact_mcnemar(a, b)) or '–'} | {vls} |"
+                )
+            a, b = pooled([x[1] for x in pairs]), pooled([x[2] for x in pairs])
+            splits = [m for m in (exact_mcnemar(x[1], x[2]) for x in pairs) if m]
+            per_steps.setdefault(steps, {})[t] = a["success_rate"], b["success_rate"], splits
+            if len(pairs) > 1:
+                rows.append(
+                    f"| {t} | **pooled** | {steps or '?'} | {fmt(a)} | {fmt(b)} |"
+                    f" {a['success_rate'] - b['success_rate']:+.2f} (z ≈ {two_proportion_z(a, b):.1f}) |"
+                    f" {split_cell(summed_split(splits)) or '–'} | |"
+                )
     if not rows:
         return []
-    if len(per_task) > 1:
-        ma = float(np.mean([x[0] for x in per_task.values()]))
-        mb = float(np.mean([x[1] for x in per_task.values()]))
-        m = summed_split([s for x in per_task.values() for s in x[2]])
-        rows.append(
-            f"| **mean** ({len(per_task)} tasks) | | | **{ma:.3f}** | **{mb:.3f}** | **{ma - mb:+.3f}** |"
-            f" {split_cell(m) or '–'} | |"
-        )
+    for steps in sorted(per_steps):
+        per_task = per_steps[steps]
+        if len(per_task) > 1:
+            ma = float(np.mean([x[0] for x in per_task.values()]))
+            mb = float(np.mean([x[1] for x in per_task.values()]))
+            m = summed_split([s for x in per_task.values() for s in x[2]])
+            rows.append(
+                f"| **mean** ({len(per_task)} tasks) | | {steps or '?'} | **{ma:.3f}** | **{mb:.3f}** |"
+                f" **{ma - mb:+.3f}** | {split_cell(m) or '–'} | |"
+            )
     return [
         "",
         'One camera (the front one alone, `cameras=["front"]`, of the same two-camera recordings), trained as',
-        "long; paired: the layouts only the fused policy solved / only the 2D-only one, exact McNemar p. Its",
+        "long or longer (the steps column); paired: the layouts only the fused policy solved / only the 2D-only",
+        "one, exact McNemar p. The pooled and mean rows pool the pairs of one training length only. Its",
         "stack_cube rows ran with the at-rest success rule (docs/sim.md); the stack_cube evaluations of the",
         "tables above ran before that rule (the notes below replay them under it):",
         "",

@@ -237,12 +237,37 @@ def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_s
         ("stack_cube", "2d_front"): res([False, False, False, False, False]),
     }
     lines = pc.one_camera_lines({tree: results, seed1: more})
-    pooled_row = next(x for x in lines if x.startswith("| place_in_bin | **pooled** |"))
+    pooled_row = next(x for x in lines if x.startswith("| place_in_bin | **pooled** | 40 |"))
     # 4/10 vs 5/10; splits 2 / 1 and 0 / 2 sum to 2 / 3: exact p = 2 (1 + 5 + 10) / 2^5 = 1
     assert "| **0.40** (4/10;" in pooled_row and "| -0.10 (z ≈ -0.4) | 2 / 3 (p ≈ 1) |" in pooled_row
-    mean_row = next(x for x in lines if x.startswith("| **mean** (2 tasks) |"))
+    mean_row = next(x for x in lines if x.startswith("| **mean** (2 tasks) | | 40 |"))
     # place_in_bin 0.40 / 0.50, stack_cube 0.40 / 0.00; splits 2 / 1, 0 / 2, 2 / 0 sum to 4 / 3
     assert "| **0.400** | **0.250** | **+0.150** | 4 / 3 (p ≈ 1) |" in mean_row
+    # a pair trained twice as long (seed 0 again) is its own row after the 40-step ones, pooled with none of
+    # them: the 40-step pooled and mean rows are unchanged, and it alone makes no pooled or mean row
+    longer = tmp_path / "claim_long_seed0_80"
+    for task in ("place_in_bin", "stack_cube"):
+        for variant in ("fused", "fused_front"):
+            cfg = pc.variant_config(task, pc.VARIANTS[variant], pc.Recipe(steps=80, seed=0))
+            pc.write_json(longer / "configs" / f"{task}_{variant}.json", cfg)
+    long_res = {
+        ("place_in_bin", "fused_front"): res([True, True, True, True, False]),
+        ("place_in_bin", "2d_front"): res([True, False, False, False, False]),
+    }
+    both = pc.one_camera_lines({longer: long_res, tree: results, seed1: more})
+    table = [x for x in both if x.startswith("| place_in_bin")]
+    assert [x.split(" | ")[1:3] for x in table] == [
+        ["0", "40"],
+        ["1", "40"],
+        ["**pooled**", "40"],
+        ["0", "80"],
+    ]
+    assert (
+        table[-1].startswith("| place_in_bin | 0 | 80 | **0.80** (4/5;")
+        and "| 3 / 0 (p ≈ 0.25) |" in table[-1]
+    )
+    assert pooled_row in both and mean_row in both
+    assert not any(x.startswith(("| place_in_bin | **pooled** | 80", "| **mean** (1 tasks)")) for x in both)
 
 
 def test_pooled_seeds_sum_their_paired_splits_and_name_the_seeds_that_have_episode_rows(pc):
