@@ -204,6 +204,14 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
     assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
 
 
+def write_configs(pc, tree: Path, steps: int, seed: int) -> None:
+    """The configs a tree's stages write, for the fused and one-camera fused variants of the multi-stage tasks."""
+    for task in ("place_in_bin", "stack_cube"):
+        for variant in ("fused", "fused_front"):
+            cfg = pc.variant_config(task, pc.VARIANTS[variant], pc.Recipe(steps=steps, seed=seed))
+            pc.write_json(tree / "configs" / f"{task}_{variant}.json", cfg)
+
+
 def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_same_layouts(pc, tmp_path):
     tree = tmp_path / "claim_long"
     for variant in ("fused", "fused_front", "2d_front"):
@@ -226,10 +234,7 @@ def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_s
     assert pc.one_camera_lines({tree: {k: v for k, v in results.items() if k[1] != "2d_front"}}) == []
     # a second seed's tree, with stack_cube too: place_in_bin pooled over both seeds, and the mean of the tasks
     seed1 = tmp_path / "claim_long_seed1"
-    for task in ("place_in_bin", "stack_cube"):
-        for variant in ("fused", "fused_front"):
-            cfg = pc.variant_config(task, pc.VARIANTS[variant], pc.Recipe(steps=40, seed=1))
-            pc.write_json(seed1 / "configs" / f"{task}_{variant}.json", cfg)
+    write_configs(pc, seed1, steps=40, seed=1)
     more = {
         ("place_in_bin", "fused_front"): res([True, False, False, False, False]),
         ("place_in_bin", "2d_front"): res([True, True, True, False, False]),
@@ -246,10 +251,7 @@ def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_s
     # a pair trained twice as long (seed 0 again) is its own row after the 40-step ones, pooled with none of
     # them: the 40-step pooled and mean rows are unchanged, and it alone makes no pooled or mean row
     longer = tmp_path / "claim_long_seed0_80"
-    for task in ("place_in_bin", "stack_cube"):
-        for variant in ("fused", "fused_front"):
-            cfg = pc.variant_config(task, pc.VARIANTS[variant], pc.Recipe(steps=80, seed=0))
-            pc.write_json(longer / "configs" / f"{task}_{variant}.json", cfg)
+    write_configs(pc, longer, steps=80, seed=0)
     long_res = {
         ("place_in_bin", "fused_front"): res([True, True, True, True, False]),
         ("place_in_bin", "2d_front"): res([True, False, False, False, False]),

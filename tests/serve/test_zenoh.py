@@ -7,6 +7,7 @@ import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -259,11 +260,9 @@ def test_actions_publishers_are_bounded_with_any_robot_id(
     assert not node._publishers
 
 
-def test_queries_queued_when_the_service_stops_are_answered_unavailable(
-    models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Stopping the service with queries still queued behind its workers: each querier gets a reply that says
-    the service is going away (and can retry elsewhere), none is left with no reply at all."""
+def _one_worker_node(models: dict[str, Path], instance: str, slow: Any) -> tuple[Any, Any, zenoh.Session]:
+    """A started ZenohNode with one worker whose request path is ``slow(real_process)``, the runtime it serves,
+    and a peer client connected to it once the service's liveliness token is visible (the route is up)."""
     from nr3d_serve import zenoh_node
     from nr3d_serve.metrics import Metrics
     from nr3d_serve.process import free_port
@@ -275,22 +274,35 @@ def test_queries_queued_when_the_service_stops_are_answered_unavailable(
         model=str(models["act"]),
         zenoh_listen=endpoint,
         zenoh_workers=1,
-        instance="drain",
+        instance=instance,
         max_frame_age_ms=10000,
     )
     pol = OnnxPolicy(models["act"], threads=1)
     node = zenoh_node.ZenohNode(pol, settings, Metrics())
-    real = node.process
-    monkeypatch.setattr(node, "process", lambda *a: (time.sleep(0.5), real(*a))[1])  # a slow model
+    node.process = slow(node.process)
     node.start()
     client = open_session(build_zenoh_config("peer", connect=[endpoint]))
+    deadline = time.monotonic() + 10
+    while (
+        not list(client.liveliness().get(f"nr3d/service/{instance}", timeout=1.0))
+        and time.monotonic() < deadline
+    ):
+        time.sleep(0.1)
+    return node, pol, client
+
+
+def test_queries_queued_when_the_service_stops_are_answered_unavailable(
+    models: dict[str, Path],
+) -> None:
+    """Stopping the service with queries still queued behind its workers: each querier gets a reply that says
+    the service is going away (and can retry elsewhere), none is left with no reply at all."""
+    node, pol, client = _one_worker_node(
+        models,
+        "drain",
+        lambda real: lambda *a: (time.sleep(0.5), real(*a))[1],  # a slow model
+    )
     try:
-        deadline = time.monotonic() + 10  # the route is up once the service's liveliness token is visible
-        while (
-            not list(client.liveliness().get("nr3d/service/drain", timeout=1.0))
-            and time.monotonic() < deadline
-        ):
-            time.sleep(0.1)
+        deadline = time.monotonic() + 10
 
         def ask(i: int) -> list[bytes]:
             replies = client.get("nr3d/r1/act", payload=frame(5, i), timeout=10.0)
@@ -318,45 +330,23 @@ def test_queries_queued_when_the_service_stops_are_answered_unavailable(
     assert len(errors) >= 3 and all(e.code == "unavailable" for e in errors), errors
 
 
-def test_frames_queued_when_the_service_stops_are_dropped_not_inferred(
-    models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_frames_queued_when_the_service_stops_are_dropped_not_inferred(models: dict[str, Path]) -> None:
     """Frames streamed by several robots wait behind the one worker; stopping the service finishes the frame in
     flight and drops the rest (a frame has no querier waiting on a reply): shutdown does not run the model
     once per queued robot, and nothing is inferred after close() began."""
-    from nr3d_serve import zenoh_node
-    from nr3d_serve.metrics import Metrics
-    from nr3d_serve.process import free_port
-    from nr3d_serve.runtime import OnnxPolicy
-    from nr3d_serve.settings import load_settings
+    started: list[tuple[str, bool]] = []
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = load_settings(
-        model=str(models["act"]),
-        zenoh_listen=endpoint,
-        zenoh_workers=1,
-        instance="drain-frames",
-        max_frame_age_ms=10000,
-    )
-    pol = OnnxPolicy(models["act"], threads=1)
-    node = zenoh_node.ZenohNode(pol, settings, Metrics())
-    real, started = node.process, []
+    def slow(real: Any) -> Any:  # a slow model that notes whether close() had begun when each run started
+        def run(robot: str, payload: bytes, kind: str) -> bytes:
+            started.append((robot, node._closing.is_set()))
+            time.sleep(0.5)
+            return real(robot, payload, kind)
 
-    def slow(robot: str, payload: bytes, kind: str) -> bytes:  # a slow model
-        started.append((robot, node._closing.is_set()))
-        time.sleep(0.5)
-        return real(robot, payload, kind)
+        return run
 
-    monkeypatch.setattr(node, "process", slow)
-    node.start()
-    client = open_session(build_zenoh_config("peer", connect=[endpoint]))
+    node, pol, client = _one_worker_node(models, "drain-frames", slow)
     try:
         deadline = time.monotonic() + 10
-        while (
-            not list(client.liveliness().get("nr3d/service/drain-frames", timeout=1.0))
-            and time.monotonic() < deadline
-        ):
-            time.sleep(0.1)
         robots = [f"r{i}" for i in range(6)]
         for i, r in enumerate(robots):  # one frame each, then a newer one for the first robot
             client.put(f"nr3d/{r}/frame", frame(5, i))
