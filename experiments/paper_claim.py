@@ -868,8 +868,15 @@ def longer_section(
 
 
 def train_seed(tree: Path, task: str) -> int:
-    """The training seed a tree's fused config of ``task`` used."""
-    return int(json.loads((tree / "configs" / f"{task}_fused.json").read_text())["train"]["seed"])
+    """The training seed a tree used for ``task``: its fused config's, or (a tree that trained other variants
+    only, such as the one-camera pair) the first of its configs for that task. Every variant of one tree
+    trains with the tree's ``--seed``."""
+    configs = tree / "configs"
+    fused = configs / f"{task}_fused.json"
+    found = [fused] if fused.is_file() else sorted(configs.glob(f"{task}_*.json"))
+    if not found:
+        raise FileNotFoundError(f"no training config of {task} in {configs}")
+    return int(json.loads(found[0].read_text())["train"]["seed"])
 
 
 def exact_mcnemar(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int, float] | None:

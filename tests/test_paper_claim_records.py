@@ -269,6 +269,13 @@ def test_the_longer_section_sets_the_one_camera_pair_against_each_other_on_the_s
         and "| 3 / 0 (p ≈ 0.25) |" in table[-1]
     )
     assert pooled_row in both and mean_row in both
+    # a tree that trained the one-camera pair alone (no fused config) still names its training seed
+    alone = tmp_path / "claim_long_seed5_80"
+    for variant in ("fused_front", "2d_front"):
+        cfg = pc.variant_config("place_in_bin", pc.VARIANTS[variant], pc.Recipe(steps=80, seed=5))
+        pc.write_json(alone / "configs" / f"place_in_bin_{variant}.json", cfg)
+    row = next(x for x in pc.one_camera_lines({alone: long_res}) if x.startswith("| place_in_bin"))
+    assert row.startswith("| place_in_bin | 5 | 80 | **0.80** (4/5;")
     assert not any(x.startswith(("| place_in_bin | **pooled** | 80", "| **mean** (1 tasks)")) for x in both)
 
 
