@@ -298,8 +298,9 @@ def test_place_in_bin_needs_the_eraser_inside_below_the_rim_and_let_go(sims):
 
 
 def test_a_touch_is_contact_with_the_gripper_or_the_tool_point_within_two_cm(sims):
-    """Either alone counts: open jaws around the cube's top (no contact, the tool point 1.9 cm from its centre),
-    or a jaw against its side (the tool point 3 cm off); open jaws a little higher (neither) do not."""
+    """Either alone counts: open jaws around the cube's top (no contact, the tool point about 1.85 cm from its
+    centre), or a jaw against its side (the tool point about 3.1 cm off); open jaws 2.5 cm above its centre
+    (neither) do not. ``_closed_on`` only solves the top-down pose here: the jaws are opened after it."""
     sim = sims["touch_cube"]
     sim.reset("touch_cube", 3)
     cube = np.array([0.0, 0.15, CUBE_HALF])
