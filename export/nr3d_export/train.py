@@ -306,6 +306,11 @@ def plot_path_for(checkpoint: Path) -> Path:
     return checkpoint.with_name(checkpoint.stem + ".loss.png")
 
 
+def best_path_for(checkpoint: Path) -> Path:
+    """Where ``keep_best`` keeps the weights of the lowest validation loss: ``run.pt`` -> ``run.best.pt``."""
+    return checkpoint.with_name(checkpoint.stem + ".best" + checkpoint.suffix)
+
+
 def _dist_env() -> tuple[bool, int, int, int]:
     """(distributed, rank, world_size, local_rank) from torchrun's environment variables."""
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
@@ -349,6 +354,7 @@ def train(
     cameras_fixed: bool = False,
     augment: bool | None = None,
     stop_after: int | None = None,
+    keep_best: bool = False,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> TrainResult:
@@ -362,6 +368,9 @@ def train(
     ``augment``: random crops; None means off for a new run and the checkpoint's setting when resuming.
     ``stop_after``: stop (and checkpoint) at that step while keeping the schedule of ``cfg.train.steps``, so a
     run split into pieces with ``resume`` follows the same curve as one uninterrupted run.
+    ``keep_best``: also keep the weights of the lowest validation loss so far in ``best_path_for(out)`` (a
+    checkpoint like ``out`` at the step that reached it, without the optimizer state: it is for export, not to
+    resume from). Written at each validation that improves on every earlier one, a resumed run's included.
     """
     out = Path(out)
     distributed, rank, world, local_rank = _dist_env()
@@ -479,6 +488,12 @@ def train(
     )
     train_data = BCDataset(ds, pcfg, intr, train_eps, augment=augment, seed=tcfg.seed + rank)
     val_data = BCDataset(ds, pcfg, intr, val_eps) if val_eps else None
+    if keep_best and val_data is None:
+        raise ConfigError(
+            "--keep-best needs validation episodes to pick the best weights by, and this run holds none out"
+            f" (val_fraction {tcfg.val_fraction}, {ds.num_episodes} episode(s)); expected val_fraction > 0"
+            " and two or more episodes"
+        )
     say(f"decoded in {time.perf_counter() - t_dec:.1f} s")
 
     if loaded is not None:
@@ -573,10 +588,9 @@ def train(
             return "no checkpoint was written yet"
         return f"last good checkpoint: {str(last_good[0])!r} (step {last_good[1]})"
 
-    def checkpoint(at: int) -> None:
-        nonlocal last_good
-        if rank != 0:
-            return
+    best_val = min((v for _, v in val_curve), default=float("inf"))  # a resumed run's earlier validations
+
+    def check_finite(at: int) -> None:
         # a finite loss can still give non-finite gradients (and Adam then NaN weights): never overwrite the
         # last good checkpoint with them
         bad = nonfinite_weights(policy)
@@ -585,6 +599,37 @@ def train(
                 f"weights became NaN or infinite by step {at} ({bad[:3]}); {last_good_text()}."
                 " Lower --lr or check the data"
             )
+
+    def recipe() -> dict[str, Any]:
+        return {
+            "dataset": str(Path(dataset).resolve()),
+            "episodes": ds.num_episodes,
+            "train_episodes": train_eps,
+            "val_episodes": val_eps,
+            "intrinsics_source": source,
+            # camera -> the 3x3 the policy trained with, at its input size (before augmentation crops):
+            # the exporter makes it the service's default for clients that send none
+            "intrinsics": {c: train_data.intrinsics[i].tolist() for i, c in enumerate(pcfg.cameras)},
+            "world_size": world,
+            "augment": augment,
+            "depth_pretrain_loss": [depth_losses[0], depth_losses[-1]] if depth_losses else None,
+            "optimizer": "AdamW",
+            "schedule": f"linear warm-up {tcfg.warmup_steps} steps, cosine to 0 at {tcfg.steps}",
+        }
+
+    def history() -> dict[str, list[list[float]]]:
+        return {"train": [list(x) for x in train_curve], "val": [list(x) for x in val_curve]}
+
+    def save_best(at: int, value: float) -> None:
+        check_finite(at)
+        extra = {"history": history(), "recipe": recipe(), "best": {"step": at, "validation": value}}
+        save_checkpoint(best_path_for(out), ema or policy, cfg, step=at, extra=extra)
+
+    def checkpoint(at: int) -> None:
+        nonlocal last_good
+        if rank != 0:
+            return
+        check_finite(at)
         rng = {
             "torch": torch.get_rng_state(),
             "sampler": sampler.get_state(),
@@ -592,25 +637,7 @@ def train(
         }
         if dev.type == "cuda":
             rng["cuda"] = torch.cuda.get_rng_state(dev)
-        extra: dict[str, Any] = {
-            "rng": rng,
-            "history": {"train": [list(x) for x in train_curve], "val": [list(x) for x in val_curve]},
-            "recipe": {
-                "dataset": str(Path(dataset).resolve()),
-                "episodes": ds.num_episodes,
-                "train_episodes": train_eps,
-                "val_episodes": val_eps,
-                "intrinsics_source": source,
-                # camera -> the 3x3 the policy trained with, at its input size (before augmentation crops):
-                # the exporter makes it the service's default for clients that send none
-                "intrinsics": {c: train_data.intrinsics[i].tolist() for i, c in enumerate(pcfg.cameras)},
-                "world_size": world,
-                "augment": augment,
-                "depth_pretrain_loss": [depth_losses[0], depth_losses[-1]] if depth_losses else None,
-                "optimizer": "AdamW",
-                "schedule": f"linear warm-up {tcfg.warmup_steps} steps, cosine to 0 at {tcfg.steps}",
-            },
-        }
+        extra: dict[str, Any] = {"rng": rng, "history": history(), "recipe": recipe()}
         saved = policy
         if ema is not None:  # export the EMA weights; keep the raw ones to resume training
             extra["train_weights"] = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
@@ -651,6 +678,9 @@ def train(
             if val_data is not None and rank == 0 and (step % tcfg.val_every == 0 or step == end):
                 val_curve.append((step, evaluate(ema or policy, val_data, tcfg.batch_size, dev)))
                 bar.write(f"step {step}: train {train_curve[-1][1]:.4g}, validation {val_curve[-1][1]:.4g}")
+                if keep_best and val_curve[-1][1] < best_val:
+                    best_val = val_curve[-1][1]
+                    save_best(step, best_val)
             if step % tcfg.ckpt_every == 0 or step == end:
                 checkpoint(step)
     finally:
@@ -662,6 +692,8 @@ def train(
             dist.destroy_process_group()
     if rank == 0:
         say(f"wrote {str(out)!r} (step {step}) and {str(plot_path_for(out))!r}")
+        if keep_best and best_path_for(out).is_file():
+            say(f"lowest validation loss {best_val:.4g}: its weights are in {str(best_path_for(out))!r}")
     return TrainResult(out, plot_path_for(out) if rank == 0 else None, step, train_curve, val_curve, cfg)
 
 
@@ -710,6 +742,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (GPU when there)")
     ap.add_argument(
         "--resume", nargs="?", const=True, default=None, metavar="CKPT", help="continue from --out or CKPT"
+    )
+    ap.add_argument(
+        "--keep-best",
+        action="store_true",
+        help="also keep the weights of the lowest validation loss in OUT's stem + .best.pt (for export)",
     )
     ap.add_argument(
         "--fov", type=float, metavar="DEG", help="vertical field of view for datasets without intrinsics"
@@ -772,6 +809,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             intrinsics_mode=args.intrinsics,
             cameras_fixed=cameras_fixed,
             augment=args.augment,
+            keep_best=args.keep_best,
             progress=not args.quiet,
         )
     except (ConfigError, DatasetError, CheckpointError) as e:

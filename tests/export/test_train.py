@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -17,7 +18,16 @@ from nr3d_export.data.lerobot import LeRobotDataset
 from nr3d_export.data.synthetic import write_synthetic_dataset
 from nr3d_export.data.torch_dataset import BCDataset, DepthPairs
 from nr3d_export.model.policy import build_policy
-from nr3d_export.train import lr_factor, main, restore_rng, resume_seeds, split_episodes, train
+from nr3d_export.train import (
+    best_path_for,
+    evaluate,
+    lr_factor,
+    main,
+    restore_rng,
+    resume_seeds,
+    split_episodes,
+    train,
+)
 
 from nr3d_serve.errors import ConfigError
 
@@ -267,6 +277,51 @@ def test_same_seed_same_curve_and_resume_continues_the_same_run(dataset, tmp_pat
     d = train(dataset, None, tmp_path / "d.pt", resume=True, progress=False)
     assert d.step == 8
     np.testing.assert_allclose([v for _, v in d.train_curve], [v for _, v in a.train_curve], rtol=1e-5)
+
+
+def test_keep_best_keeps_the_weights_of_the_lowest_validation_loss_across_a_resume(dataset, tmp_path):
+    """With keep_best, run.best.pt holds the weights that reached the lowest validation loss (re-evaluated, they
+    give it again), at that step, whatever later validations say, and a resumed run keeps improving on it."""
+    out = tmp_path / "run.pt"
+    cfg = _small_cfg(steps=16, batch_size=4, val_every=2, lr=3e-3)
+    train(dataset, cfg, out, stop_after=8, keep_best=True, progress=False)
+    first = load_checkpoint(best_path_for(out))
+    wild = tmp_path / "wild.pt"  # the same first part, resumed at a learning rate that makes it worse
+    shutil.copy(out, wild)
+    shutil.copy(best_path_for(out), best_path_for(wild))
+    worse = train(dataset, None, wild, resume=True, keep_best=True, overrides={"lr": 0.1}, progress=False)
+    assert min(v for s, v in worse.val_curve if s > 8) > first.extra["best"]["validation"]
+    assert best_path_for(wild).read_bytes() == best_path_for(out).read_bytes()  # the first part's best stands
+    res = train(dataset, None, out, resume=True, keep_best=True, progress=False)
+    vals = res.val_curve
+    assert [s for s, _ in vals] == list(range(2, 17, 2))
+    step, low = min(vals, key=lambda x: x[1])
+    best = load_checkpoint(best_path_for(out))
+    assert best.step == step and best.extra["best"] == {"step": step, "validation": low}
+    assert first.step == min(vals[:4], key=lambda x: x[1])[0]  # the best of the first part, then improved on
+    ds = LeRobotDataset(dataset)
+    val_eps = best.extra["recipe"]["val_episodes"]
+    assert val_eps == load_checkpoint(out).extra["recipe"]["val_episodes"] and val_eps
+    data = BCDataset(ds, best.config.policy, ds.intrinsics, val_eps)
+    again = evaluate(best.policy, data, 4, torch.device("cpu"))
+    assert again == pytest.approx(low, rel=1e-5)
+    if step != 16:  # the last weights are another point of the curve: the best file is not a copy of them
+        assert evaluate(load_checkpoint(out).policy, data, 4, torch.device("cpu")) != pytest.approx(low)
+    # the best file is a checkpoint the exporter takes as it is
+    from nr3d_export.onnx_export import main as export_main
+
+    assert export_main([str(best_path_for(out)), "-o", str(tmp_path / "best.onnx"), "--no-verify"]) == 0
+    # on the command line
+    cli = tmp_path / "cli.pt"
+    args = [str(dataset), "--out", str(cli), "--steps", "4", "--val-every", "2", "--keep-best", "--quiet"]
+    assert main([*args, *SET_ARGS]) == 0
+    assert load_checkpoint(best_path_for(cli)).step in (2, 4)
+    # no validation episodes: nothing to pick the best by, refused before any training
+    with pytest.raises(ConfigError, match="--keep-best needs validation episodes"):
+        train(
+            dataset, _small_cfg(steps=2, val_fraction=0.0), tmp_path / "n.pt", keep_best=True, progress=False
+        )
+    assert not (tmp_path / "n.pt").exists()
 
 
 def test_resume_applies_a_new_lr_weight_decay_and_lr_backbone(dataset, tmp_path):
