@@ -118,6 +118,7 @@ class Recipe:
     phase_episodes: int = 50
     service_episodes: int = 3
     device: str = "cpu"  # nr3d-train --device: "auto" or "cuda" trains on a GPU where there is one
+    keep_best: bool = False  # nr3d-train --keep-best: also export and evaluate the lowest-validation weights
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -182,15 +183,24 @@ def records_for(root: Path) -> Path:
     return REPO / "experiments" / "records" / root.name
 
 
-def final_losses(log_file: Path) -> dict[str, float] | None:
-    """(validation, train) loss at the last logged step, from the trainer's lines ``step N: train X, validation Y``."""
+def final_losses(log_file: Path, best: bool = False) -> dict[str, float] | None:
+    """(validation, train) loss at the last logged step, from the trainer's lines ``step N: train X, validation Y``;
+    with ``best`` also the lowest validation loss logged and its step (``best_validation``, ``best_step``: the
+    weights ``nr3d-train --keep-best`` kept)."""
     if not log_file.is_file():
         return None
-    last = [ln for ln in log_file.read_text().splitlines() if ln.startswith("step ") and "validation" in ln]
-    if not last:
+    lines = [ln for ln in log_file.read_text().splitlines() if ln.startswith("step ") and "validation" in ln]
+    if not lines:
         return None
-    parts = last[-1].replace(",", "").replace(":", "").split()
-    return {"step": int(parts[1]), "validation": float(parts[-1]), "train": float(parts[3])}
+    rows = []
+    for ln in lines:
+        parts = ln.replace(",", "").replace(":", "").split()
+        rows.append({"step": int(parts[1]), "validation": float(parts[-1]), "train": float(parts[3])})
+    out: dict[str, float] = dict(rows[-1])
+    if best:
+        low = min(rows, key=lambda r: r["validation"])  # the first of equal ones, as nr3d-train keeps it
+        out |= {"best_step": low["step"], "best_validation": low["validation"]}
+    return out
 
 
 def archive(root: Path, records: Path) -> None:
@@ -206,7 +216,8 @@ def archive(root: Path, records: Path) -> None:
                 os.replace(tmp, dst)
     for e in Log(root).entries:
         if e["stage"] == "train":
-            losses = final_losses(root / "logs" / f"train_{e['task']}_{e['variant']}.log")
+            best = "--keep-best" in e["command"].split()
+            losses = final_losses(root / "logs" / f"train_{e['task']}_{e['variant']}.log", best)
             if losses is not None:
                 write_json(records / "losses" / f"{e['task']}_{e['variant']}.json", losses)
 
@@ -266,7 +277,7 @@ def train_command(root: Path, task: str, v: Variant, recipe: Recipe) -> tuple[li
     ckpt = root / "ckpt" / task / f"{v.name}.pt"
     cfg_file = root / "configs" / f"{task}_{v.name}.json"
     cmd = ["nr3d-train", rel(root / "data" / task), "--config", rel(cfg_file), "--out", rel(ckpt)]
-    cmd += ["--device", recipe.device, "--quiet"]
+    cmd += ["--device", recipe.device, "--quiet"] + (["--keep-best"] if recipe.keep_best else [])
     return cmd, ckpt, cfg_file
 
 
@@ -293,9 +304,11 @@ def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> 
     return ckpt
 
 
-def export_stage(root: Path, task: str, v: Variant, int8: bool, log: Log) -> Path:
-    ckpt = root / "ckpt" / task / f"{v.name}.pt"
-    onnx = root / "onnx" / task / f"{v.name}.onnx"
+def export_stage(root: Path, task: str, v: Variant, int8: bool, log: Log, best: bool = False) -> Path:
+    """Export the variant's last weights (or with ``best`` its lowest-validation ones, ``<variant>.best``)."""
+    name = v.name + (".best" if best else "")
+    ckpt = root / "ckpt" / task / f"{name}.pt"
+    onnx = root / "onnx" / task / f"{name}.onnx"
     want = [onnx] + ([onnx.with_suffix(".int8.onnx")] if int8 else [])
     if all(p.is_file() for p in want):
         return onnx
@@ -304,8 +317,8 @@ def export_stage(root: Path, task: str, v: Variant, int8: bool, log: Log) -> Pat
     if int8:
         cmd += ["--int8", "--calib", data]
     onnx.parent.mkdir(parents=True, exist_ok=True)
-    wall = run_command(cmd, root / "logs" / f"export_{task}_{v.name}.log")
-    log.add("export" + ("+int8" if int8 else ""), task, v.name, shlex.join(cmd), wall)
+    wall = run_command(cmd, root / "logs" / f"export_{task}_{name}.log")
+    log.add("export" + ("+int8" if int8 else ""), task, name, shlex.join(cmd), wall)
     return onnx
 
 
@@ -442,22 +455,25 @@ def lockstep_eval(
     }
 
 
-def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, int8: bool, log: Log) -> dict[str, Any]:
-    suffix = ".int8" if int8 else ""
-    out = root / "eval" / task / f"{v.name}{suffix}.json"
+def eval_stage(root: Path, task: str, v: Variant, recipe: Recipe, kind: str, log: Log) -> dict[str, Any]:
+    """Evaluate the variant's exported model in closed loop; ``kind`` "" (fp32), ".int8" or ".best" (the
+    lowest-validation weights) picks which of its ONNX files."""
+    out = root / "eval" / task / f"{v.name}{kind}.json"
     if out.is_file():
         old = json.loads(out.read_text())
         if old["episodes"] >= recipe.eval_episodes:
             return old
-    model = root / "onnx" / task / f"{v.name}{suffix}.onnx"
+    model = root / "onnx" / task / f"{v.name}{kind}.onnx"
     res = lockstep_eval(model, task, recipe.eval_episodes)
     write_json(out, res)
+    flag = {"": "", ".int8": " --int8", ".best": " --keep-best"}[kind]
     cmd = (
         f"python experiments/paper_claim.py --root {rel(root)} --stages eval --tasks {task} --variants {v.name}"
-        f"{' --int8' if int8 else ''} --eval-episodes {recipe.eval_episodes}"
+        f"{flag} --eval-episodes {recipe.eval_episodes}"
     )
-    log.add("eval" + suffix, task, v.name, cmd, res["wall_s"], success_rate=res["success_rate"])
-    print(f"{task} {v.name}{suffix}: {res['successes']}/{res['episodes']} in {res['wall_s']} s", flush=True)
+    stage, name = ("eval" + kind, v.name) if kind != ".best" else ("eval", v.name + kind)
+    log.add(stage, task, name, cmd, res["wall_s"], success_rate=res["success_rate"])
+    print(f"{task} {v.name}{kind}: {res['successes']}/{res['episodes']} in {res['wall_s']} s", flush=True)
     return res
 
 
@@ -859,6 +875,7 @@ def longer_section(
     lines += int8_lines(results2, tasks)
     lines += variant_lines({longer: results2, **seeded})
     lines += one_camera_lines({longer: results2, **seeded})
+    lines += best_lines({longer: results2, **seeded})
     entries = Log(longer).entries
     out = [*lines, "", *stage_table(entries), "", *command_block(entries), ""]
     for tree in longer_seeds:
@@ -1016,6 +1033,52 @@ def one_camera_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -
         "| task | training seed | steps | NoReal3D, front only | 2D only, front only | fused − 2D | paired"
         " | validation loss fused / 2D |",
         "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+
+
+def best_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> list[str]:
+    """Each policy's lowest-validation weights (``--keep-best``, result ``<variant>.best``) against its last-step
+    weights on the same layouts, and where a tree has both for the fused and the 2D-only variant of a pair, the
+    two lowest-validation policies paired against each other; nothing where no tree kept the best weights."""
+    rows: list[str] = []
+    for tree, res in trees.items():
+        for t in TASKS:
+            kept = [v for v in VARIANTS if (t, v) in res and (t, f"{v}.best") in res]
+            for v in kept:
+                last, best = res[(t, v)], res[(t, f"{v}.best")]
+                p = tree / "losses" / f"{t}_{v}.json"
+                loss = json.loads(p.read_text()) if p.is_file() else {}
+                at = (
+                    f"step {loss['best_step']}, {loss['best_validation']:.4f}" if "best_step" in loss else "–"
+                )
+                final = f"step {loss['step']}, {loss['validation']:.4f}" if "step" in loss else "–"
+                rows.append(
+                    f"| {t} | {train_seed(tree, t)} | {VARIANTS[v].label} | {fmt(last)} ({final}) |"
+                    f" {fmt(best)} ({at}) | {best['success_rate'] - last['success_rate']:+.2f} |"
+                    f" {split_cell(exact_mcnemar(best, last)) or '–'} |"
+                )
+            for a, b in (("fused", "2d"), ONE_CAMERA):
+                if a in kept and b in kept:
+                    fa, fb = res[(t, f"{a}.best")], res[(t, f"{b}.best")]
+                    rows.append(
+                        f"| {t} | {train_seed(tree, t)} | **{VARIANTS[a].label} − {VARIANTS[b].label}** |"
+                        f" {res[(t, a)]['success_rate'] - res[(t, b)]['success_rate']:+.2f} |"
+                        f" {fa['success_rate'] - fb['success_rate']:+.2f} | |"
+                        f" {split_cell(exact_mcnemar(fa, fb)) or '–'} |"
+                    )
+    if not rows:
+        return []
+    return [
+        "",
+        "The weights of the lowest validation loss (`--keep-best`: nr3d-train keeps them beside the last step's),",
+        "exported and evaluated on the same layouts as the last step's weights; paired: the layouts only the",
+        "lowest-validation weights solved / only the last-step ones (in a difference row: only the first policy /",
+        "only the second), exact McNemar p:",
+        "",
+        "| task | training seed | policy | last step (step, validation loss) | lowest validation loss (step, loss)"
+        " | best − last | paired |",
+        "|---|---|---|---|---|---|---|",
         *rows,
     ]
 
@@ -1325,6 +1388,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--device", default=Recipe.device, help="nr3d-train --device for the trainings (cpu, cuda, auto)"
     )
+    p.add_argument(
+        "--keep-best",
+        action="store_true",
+        help="train with nr3d-train --keep-best, then also export and evaluate each variant's lowest-validation"
+        " weights (<variant>.best)",
+    )
     p.add_argument("--ship", metavar="TASK:VARIANT", default=None, help="copy that model to --default-model")
     p.add_argument("--default-model", type=Path, default=REPO / "nr3d_serve" / "models" / "default.onnx")
     p.add_argument(
@@ -1442,6 +1511,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         phase_episodes=args.phase_episodes,
         service_episodes=args.service_episodes,
         device=args.device,
+        keep_best=args.keep_best,
     )
     root = args.root
     root.mkdir(parents=True, exist_ok=True)
@@ -1480,12 +1550,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 q = args.int8 and name == "fused"
                 if "train" in stages:
                     train_stage(root, task, v, recipe, log)
+                best = recipe.keep_best and (root / "ckpt" / task / f"{name}.best.pt").is_file()
                 if "export" in stages:
                     export_stage(root, task, v, q, log)
+                    if best:
+                        export_stage(root, task, v, False, log, best=True)
                 if "eval" in stages:
-                    eval_stage(root, task, v, recipe, False, log)
+                    eval_stage(root, task, v, recipe, "", log)
                     if q:
-                        eval_stage(root, task, v, recipe, True, log)
+                        eval_stage(root, task, v, recipe, ".int8", log)
+                    if best:
+                        eval_stage(root, task, v, recipe, ".best", log)
                 if "service" in stages and name == "fused" and recipe.service_episodes > 0:
                     service_stage(root, task, v, recipe, log)
                 if "phases" in stages:

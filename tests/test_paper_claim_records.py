@@ -414,3 +414,95 @@ def test_bridge_rate_records_agree_with_their_rows_and_the_docs() -> None:
         f" and {s120[0]} and {s120[1]} with the bridge at 120 Hz"
     ) in doc
     assert f"McNemar p {p[0]} and {p[1]}" in doc
+
+
+def test_keep_best_exports_and_evaluates_the_lowest_validation_weights_beside_the_last(
+    pc, tmp_path, monkeypatch
+):
+    """--keep-best trains with nr3d-train --keep-best; where the trainer left <variant>.best.pt, that checkpoint
+    is exported and evaluated as <variant>.best, its step and loss go into the records, and the report sets it
+    against the last step's weights (and the fused best against the 2D-only best) on the same layouts."""
+    root, ran = tmp_path / "claim_long_seed1", []
+    wins = {
+        "fused_front": [True, False, False, False],
+        "fused_front.best": [True, True, True, False],
+        "2d_front": [True, True, False, False],
+        "2d_front.best": [True, False, False, False],
+    }
+
+    def fake_run(cmd: list[str], log_file: Path, append: bool = False) -> float:
+        ran.append(cmd)
+        out = Path(cmd[cmd.index("--out" if cmd[0] == "nr3d-train" else "-o") + 1])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(b"weights")
+        if cmd[0] == "nr3d-train":  # the trainer's log: lowest validation at step 20, then it rises
+            log_file.parent.mkdir(parents=True, exist_ok=True)
+            log_file.write_text(
+                "step 10: train 0.5, validation 0.40\nstep 20: train 0.3, validation 0.25\n"
+                "step 30: train 0.2, validation 0.25\nstep 40: train 0.1, validation 0.31\n"
+            )
+            if "fused_front" in str(out):  # only this one kept its best weights (the other trainer was old)
+                out.with_name(out.stem + ".best.pt").write_bytes(b"best weights")
+        return 1.0
+
+    def fake_eval(model: Path, task: str, episodes: int) -> dict:
+        return {**res(wins[model.name.removesuffix(".onnx")]), "wall_s": 1.0}
+
+    monkeypatch.setattr(pc, "run_command", fake_run)
+    monkeypatch.setattr(pc, "lockstep_eval", fake_eval)
+    args = [
+        "--root",
+        str(root),
+        "--tasks",
+        "stack_cube",
+        "--variants",
+        "fused_front,2d_front",
+        "--steps",
+        "40",
+    ]
+    args += ["--seed", "1", "--stages", "train,export,eval", "--keep-best", "--no-report"]
+    args += ["--records", str(tmp_path / "records")]
+    assert pc.main(args) == 0
+    trains = [c for c in ran if c[0] == "nr3d-train"]
+    assert len(trains) == 2 and all(c[-1] == "--keep-best" for c in trains)
+    exported = [Path(c[c.index("-o") + 1]).name for c in ran if c[0] == "nr3d-export"]
+    assert exported == ["fused_front.onnx", "fused_front.best.onnx", "2d_front.onnx"]  # no 2d_front.best.pt
+    records = tmp_path / "records"
+    assert sorted(p.name for p in (records / "eval" / "stack_cube").iterdir()) == [
+        "2d_front.json",
+        "fused_front.best.json",
+        "fused_front.json",
+    ]
+    best_src = next(c for c in ran if c[0] == "nr3d-export" and c[c.index("-o") + 1].endswith(".best.onnx"))
+    assert best_src[1].endswith("ckpt/stack_cube/fused_front.best.pt")
+    # without --keep-best a later run leaves the kept weights alone: only the last step's model is evaluated
+    (root / "eval" / "stack_cube" / "fused_front.best.json").unlink()
+    assert pc.main([a for a in args if a != "--keep-best"]) == 0
+    assert not (root / "eval" / "stack_cube" / "fused_front.best.json").exists()
+    pc.archive(root, records)
+    loss = json.loads((records / "losses" / "stack_cube_fused_front.json").read_text())
+    assert loss == {"step": 40, "validation": 0.31, "train": 0.1, "best_step": 20, "best_validation": 0.25}
+    # a training without --keep-best records no best step (its weights were not kept)
+    plain = tmp_path / "plain"
+    pc.Log(plain).add("train", "stack_cube", "fused", "nr3d-train d --out x.pt --device cpu --quiet", 1.0)
+    (plain / "logs").mkdir(parents=True)
+    (plain / "logs" / "train_stack_cube_fused.log").write_text("step 10: train 0.5, validation 0.40\n")
+    pc.archive(plain, tmp_path / "plain_records")
+    assert "best_step" not in json.loads(
+        (tmp_path / "plain_records/losses/stack_cube_fused.json").read_text()
+    )
+    # the report: the fused best against its last step; no 2D-only best, so no best-vs-best row
+    lines = pc.best_lines({records: pc.load_results(records)})
+    row = next(x for x in lines if x.startswith("| stack_cube | 1 | NoReal3D (add), front camera |"))
+    assert "(step 40, 0.3100) |" in row and "(step 20, 0.2500) | +0.50 | 2 / 0 (p ≈ 0.5) |" in row
+    assert not any("−" in x.split(" | ")[2] for x in lines if x.startswith("| stack_cube"))
+    # with the 2D-only best evaluated too: its row, and the two best policies paired against each other
+    pc.write_json(records / "eval" / "stack_cube" / "2d_front.best.json", res(wins["2d_front.best"]))
+    lines = pc.best_lines({records: pc.load_results(records)})
+    diff = next(x for x in lines if "**NoReal3D (add), front camera − 2D only, front camera**" in x)
+    # last step 0.25 vs 0.50; best 0.75 vs 0.25, 2 layouts only fused-best, 0 only 2D-best
+    assert diff.endswith("| -0.25 | +0.50 | | 2 / 0 (p ≈ 0.5) |")
+    assert (
+        pc.best_lines({records: {k: v for k, v in pc.load_results(records).items() if "best" not in k[1]}})
+        == []
+    )
