@@ -285,7 +285,8 @@ def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> 
     """Train one variant; a finished training (its stage logged) is kept. nr3d-train writes the checkpoint every
     ``ckpt_every`` steps, so a checkpoint without its stage entry is an interrupted training: it is resumed
     (the checkpoint's config, optimizer, RNG and schedule), not taken for a finished one."""
-    cmd, ckpt, cfg_file = train_command(root, task, v, recipe)
+    fresh, ckpt, cfg_file = train_command(root, task, v, recipe)
+    cmd = fresh
     if ckpt.is_file() and log.find("train", task, v.name) is not None:
         return ckpt
     resumed = ckpt.is_file()
@@ -299,8 +300,10 @@ def train_stage(root: Path, task: str, v: Variant, recipe: Recipe, log: Log) -> 
         cfg = variant_config(task, v, recipe)
         write_json(cfg_file, cfg)
     wall = run_command(cmd, root / "logs" / f"train_{task}_{v.name}.log", append=resumed)
-    extra = {"resumed": True} if resumed else {}
-    log.add("train", task, v.name, shlex.join(cmd), wall, config=cfg, **extra)
+    # the entry's command is the one that began the training (it reproduces the run from scratch); a resumed
+    # one also keeps the command that finished it
+    extra = {"resumed": True, "resumed_with": shlex.join(cmd)} if resumed else {}
+    log.add("train", task, v.name, shlex.join(fresh), wall, config=cfg, **extra)
     return ckpt
 
 

@@ -148,6 +148,11 @@ def test_an_interrupted_training_is_resumed_not_taken_for_finished(pc, tmp_path,
     assert cmd[-1] == "--resume" and "--config" not in cmd and append is True
     entry = log.find("train", "touch_cube", "fused")
     assert entry["resumed"] is True and entry["config"]["train"]["steps"] == 30  # the config it started with
+    # the report's command reproduces the training from scratch (with its config); the resume is kept beside it
+    assert "--config" in entry["command"] and entry["resumed_with"].endswith("--resume")
+    assert f"# {entry['command'].split('--config ')[1].split()[0]}: " in "\n".join(
+        pc.command_block(log.entries)
+    )
     assert "(resumed: this part only)" in "\n".join(pc.stage_table(log.entries))
     pc.train_stage(root, "touch_cube", v, recipe, log)  # finished and logged: kept
     assert len(ran) == 2
