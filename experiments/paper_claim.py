@@ -89,12 +89,19 @@ VARIANTS: dict[str, Variant] = {
         # the paper's monocular setting: one camera (front) of the same two-camera recordings
         Variant("fused_front", "NoReal3D (add), front camera", {"fusion": "add", "cameras": ["front"]}),
         Variant("2d_front", "2D only, front camera", {"fusion": "none", "cameras": ["front"]}, False),
+        # branch dropout in the monocular setting, where one view leaves the 2D branch without a second angle
+        Variant(
+            "fused_bd_front",
+            "NoReal3D (add), 2D branch dropout 0.5, front camera",
+            {"fusion": "add", "branch_dropout": 0.5, "cameras": ["front"]},
+        ),
     )
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
 ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d", "fused_bd")
 ONE_CAMERA = ("fused_front", "2d_front")
+ONE_CAMERA_ABLATIONS = ("fused_bd_front",)  # set against 2d_front (and fused_front) of their tree
 
 
 # Channel widths halved from the tiny preset (CNN 32-64-128-128 -> 16-32-64-64, depth U-Net 16-32-64 -> 8-16-32):
@@ -913,20 +920,23 @@ def exact_mcnemar(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int, float
 
 def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> list[str]:
     """The ablation variants trained in these trees (same steps, each tree its own training seed) against the
-    same tree's 2D-only policy on the same episodes, and pooled over the seeds that have both."""
+    same tree's 2D-only policy on the same episodes, and pooled over the seeds that have both. A one-camera
+    variant (``ONE_CAMERA_ABLATIONS``) is set against the tree's one-camera pair, ``2d_front`` and
+    ``fused_front``."""
     rows, pools = [], {}
     for t in TASKS:
-        for v in ABLATIONS:
+        for v in (*ABLATIONS, *ONE_CAMERA_ABLATIONS):
+            fused_key, base = ONE_CAMERA if v in ONE_CAMERA_ABLATIONS else ("fused", "2d")
             pairs = [
-                (tree, res[(t, v)], res[(t, "2d")])
+                (tree, res[(t, v)], res[(t, base)])
                 for tree, res in trees.items()
-                if (t, v) in res and (t, "2d") in res
+                if (t, v) in res and (t, base) in res
             ]
             for tree, a, b in pairs:
                 paired = split_cell(exact_mcnemar(a, b)) or "–"
-                fused = trees[tree].get((t, "fused"))
+                fused = trees[tree].get((t, fused_key))
                 vls = " / ".join(
-                    f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in (v, "2d"))
+                    f"{x[0]:.4f}" if x else "–" for x in (val_loss(tree, t, k) for k in (v, base))
                 )
                 rows.append(
                     f"| {t} | {train_seed(tree, t)} | {VARIANTS[v].label} | {fmt(a)} | {fmt(b)} |"
@@ -952,7 +962,8 @@ def variant_lines(trees: dict[Path, dict[tuple[str, str], dict[str, Any]]]) -> l
         "on the same eval layouts (paired: the layouts only the variant solved / only the 2D-only policy solved,",
         "exact McNemar p; on the pooled and mean rows the splits of every seed summed, each seed's layouts a",
         "stratum of matched pairs. That p asks whether these trained policies differ on such layouts; with",
-        "two or three seeds it cannot say how far another training seed would move them):",
+        "two or three seeds it cannot say how far another training seed would move them). A front-camera",
+        "variant is set against the front-camera 2D-only and NoReal3D policies of its tree:",
         "",
         "| task | training seed | variant | variant fp32 | 2D only fp32 | variant − 2D | paired | NoReal3D (add) fp32"
         " | validation loss variant / 2D |",

@@ -207,6 +207,20 @@ def test_the_longer_section_sets_each_ablation_against_its_own_trees_2d_policy(p
         pc.variant_lines({t: {("stack_cube", "2d"): r[("stack_cube", "2d")]} for t, r in trees.items()}) == []
     )
     assert pc.mcnemar_p(0, 0) == 1.0 and pc.mcnemar_p(3, 0) == 0.25
+    # a front-camera variant is set against the tree's front-camera 2D-only policy, not the two-camera one,
+    # and its reference column is the front-camera fused policy
+    seed1 = tmp_path / "claim_long_seed1"
+    trees[seed1] |= {
+        ("stack_cube", "fused_bd_front"): res([True] * 3 + [False] * 5),
+        ("stack_cube", "2d_front"): res([True] * 4 + [False] * 4),
+        ("stack_cube", "fused_front"): res([True] * 5 + [False] * 3),
+    }
+    row = next(x for x in pc.variant_lines(trees) if "2D branch dropout 0.5, front camera |" in x)
+    # 3/8 against 4/8: the layouts only the variant solved 0, only 2D-only 1 (exact p = 1)
+    assert row.startswith(
+        "| stack_cube | 1 | NoReal3D (add), 2D branch dropout 0.5, front camera | **0.38** (3/8;"
+    )
+    assert "| **0.50** (4/8;" in row and "| -0.12 | 0 / 1 (p ≈ 1) | **0.62** (5/8;" in row
 
 
 def write_configs(pc, tree: Path, steps: int, seed: int) -> None:
