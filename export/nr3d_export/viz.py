@@ -36,9 +36,11 @@ import numpy as np
 from nr3d_export.fileio import StagedFiles, dir_write_problem
 from nr3d_serve.errors import ConfigError, InputError, Nr3dError
 
-if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn, torch when a depth net runs
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+
+    from .model.policy import Nr3dPolicy
 
 CLOUD_NAMES: tuple[str, ...] = ("naive", "noreal3d_paper", "noreal3d_default")
 METRIC_KEYS: tuple[str, ...] = (
@@ -462,21 +464,28 @@ def file_frame(
     return rgb, z, k
 
 
-def depth_net_prediction(checkpoint: str, rgb: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
-    """d_pred of a trained checkpoint's depth net on ``rgb`` (H, W, 3) uint8, and the policy's depth range."""
+def policy_disparity(policy: Nr3dPolicy, rgb: np.ndarray) -> np.ndarray:
+    """d_pred, (H, W) float64, of a loaded policy's depth net on ``rgb`` (H, W, 3) uint8, with the policy's own
+    input normalisation; ConfigError for a policy without a depth net (fusion 'none')."""
     import torch
 
+    net = policy.depth_net
+    if net is None:
+        raise ConfigError("this policy has fusion 'none': it has no depth net")
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
+    x = (x - policy.img_mean) / policy.img_std  # (1, 3, H, W)
+    with torch.no_grad():
+        return net(x)[0, 0].double().numpy()
+
+
+def depth_net_prediction(checkpoint: str, rgb: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+    """d_pred of a trained checkpoint's depth net on ``rgb`` (H, W, 3) uint8, and the policy's depth range."""
     from .checkpoint import load_checkpoint
 
     ck = load_checkpoint(checkpoint)
-    net = ck.policy.depth_net
-    if net is None:
+    if ck.policy.depth_net is None:
         raise ConfigError(f"checkpoint {checkpoint!r} has fusion 'none': it has no depth net")
-    x = torch.from_numpy(rgb).permute(2, 0, 1).unsqueeze(0).float() / 255.0  # (1, 3, H, W)
-    x = (x - ck.policy.img_mean) / ck.policy.img_std  # the policy's own input normalisation
-    with torch.no_grad():
-        d = net(x)[0, 0].double().numpy()  # (H, W)
-    return d, tuple(float(v) for v in ck.config.policy.depth_range)
+    return policy_disparity(ck.policy, rgb), tuple(float(v) for v in ck.config.policy.depth_range)
 
 
 # ------------------------------------------------------------------------------------------------- CLI
