@@ -59,12 +59,14 @@ CAMERAS = "front,top"
 
 @dataclass(frozen=True)
 class Variant:
-    """One policy of the study: config overrides on the ``tiny`` preset; ``depth_pretrain`` for 3D variants."""
+    """One policy of the study: policy overrides on the ``tiny`` preset (``sets``), training overrides
+    (``train_sets``); ``depth_pretrain`` for 3D variants."""
 
     name: str
     label: str
     sets: dict[str, Any] = field(default_factory=dict)
     depth_pretrain: bool = True
+    train_sets: dict[str, Any] = field(default_factory=dict)
 
 
 # The comparison of the paper (fused vs 2D-only) and the ablations of its Sec. 4 (fusion strategy, explicit vs
@@ -95,13 +97,24 @@ VARIANTS: dict[str, Variant] = {
             "NoReal3D (add), 2D branch dropout 0.5, front camera",
             {"fusion": "add", "branch_dropout": 0.5, "cameras": ["front"]},
         ),
+        # the depth net kept as the pretraining left it: the action loss alone pulls its pseudo point cloud away
+        # from the true geometry (experiments/depth_probe.py)
+        Variant(
+            "fused_fd_front",
+            "NoReal3D (add), depth net frozen after pretraining, front camera",
+            {"fusion": "add", "cameras": ["front"]},
+            train_sets={"freeze_depth_net": True},
+        ),
     )
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
 ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d", "fused_bd")
 ONE_CAMERA = ("fused_front", "2d_front")
-ONE_CAMERA_ABLATIONS = ("fused_bd_front",)  # set against 2d_front (and fused_front) of their tree
+ONE_CAMERA_ABLATIONS = (
+    "fused_bd_front",
+    "fused_fd_front",
+)  # set against 2d_front (and fused_front) of their tree
 
 
 # Channel widths halved from the tiny preset (CNN 32-64-128-128 -> 16-32-64-64, depth U-Net 16-32-64 -> 8-16-32):
@@ -276,6 +289,7 @@ def variant_config(task: str, v: Variant, recipe: Recipe) -> dict[str, Any]:
             "batch_size": recipe.batch_size,
             "seed": recipe.seed,
             "depth_pretrain_steps": recipe.depth_pretrain_steps if pretrain else 0,
+            **v.train_sets,
         },
     }
 

@@ -49,6 +49,19 @@ def fake_run_tree(pc, root: Path) -> None:
         log.add("eval", "touch_cube", variant, f"python experiments/paper_claim.py ... {variant}", 3.0)
 
 
+def test_every_variant_config_is_one_nr3d_train_accepts_with_its_own_settings(pc) -> None:
+    from nr3d_export.config import config_from_dict
+
+    for name, v in pc.VARIANTS.items():
+        cfg = config_from_dict(pc.variant_config("stack_cube", v, pc.Recipe(steps=30, seed=4)))
+        assert (cfg.train.steps, cfg.train.seed) == (30, 4)
+        assert cfg.policy.fusion == v.sets.get("fusion", "add")
+        # the frozen-depth variant alone keeps its depth net as the pretraining left it
+        assert cfg.train.freeze_depth_net is (name == "fused_fd_front")
+        assert (cfg.train.depth_pretrain_steps > 0) is (cfg.policy.fusion != "none")
+    assert pc.VARIANTS["fused_fd_front"].sets == pc.VARIANTS["fused_front"].sets  # only the freezing differs
+
+
 def test_report_comes_from_the_records_alone(pc, tmp_path):
     root, records = tmp_path / "runs" / "claim", tmp_path / "records" / "claim"
     fake_run_tree(pc, root)

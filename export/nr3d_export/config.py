@@ -317,6 +317,9 @@ class TrainConfig:
     ema_decay: float = 0.0  # 0: off; diffusion policies use ~0.999
     depth_pretrain_steps: int = 0
     depth_pretrain_lr: float = 1e-3
+    # True: after the optional pretraining the depth net is not trained (no gradient, no update), so the pseudo
+    # point cloud keeps the geometry the pretraining (or local Depth Anything weights) gave it
+    freeze_depth_net: bool = False
 
     def __post_init__(self) -> None:
         s = "train"
@@ -338,6 +341,8 @@ class TrainConfig:
         _check_float(s, "ema_decay", self.ema_decay, 0.0, 1.0, False, True)
         _check_int(s, "depth_pretrain_steps", self.depth_pretrain_steps, 0)
         _check_float(s, "depth_pretrain_lr", self.depth_pretrain_lr, 0.0, 10.0, True, False)
+        if not isinstance(self.freeze_depth_net, bool):
+            _fail(s, "freeze_depth_net", self.freeze_depth_net, "true or false")
 
 
 @dataclass(frozen=True)

@@ -427,6 +427,17 @@ def train(
             " once, before the first training step of a new run"
         )
     pcfg, tcfg = cfg.policy, cfg.train
+    if tcfg.freeze_depth_net and not pcfg.uses_3d:
+        raise ConfigError(
+            "train.freeze_depth_net keeps the depth net's weights fixed, but policy.fusion = 'none' (the 2D-only"
+            " baseline) builds no depth net; drop freeze_depth_net or choose a fusion with a 3D branch"
+        )
+    if loaded is not None and tcfg.freeze_depth_net != loaded.config.train.freeze_depth_net:
+        raise ConfigError(
+            f"resuming: train.freeze_depth_net was {loaded.config.train.freeze_depth_net} for this run and is"
+            f" {tcfg.freeze_depth_net} now; the optimizer's parameter groups would not match the saved state, so"
+            " resume with the run's own setting (or start a new run)"
+        )
     if tcfg.depth_pretrain_steps and loaded is None and not pcfg.uses_3d:
         raise ConfigError(
             f"--depth-pretrain-steps {tcfg.depth_pretrain_steps} pretrains the depth net, but policy.fusion ="
@@ -513,6 +524,13 @@ def train(
         say(f"depth pretraining: scale-shift-invariant loss {depth_losses[0]:.4g} -> {depth_losses[-1]:.4g}")
         del pairs  # its resized depth maps are not needed for the rest of the run
         policy.train()
+    if tcfg.freeze_depth_net:
+        # GroupNorm (and Depth Anything's LayerNorm) keep no running statistics: no gradient means no change
+        policy.depth_net.requires_grad_(False)
+        if loaded is None and not tcfg.depth_pretrain_steps and pcfg.depth_model == "unet":
+            say(
+                "freeze_depth_net without --depth-pretrain-steps: the depth net keeps its random initial weights"
+            )
     ema = copy.deepcopy(policy).eval() if tcfg.ema_decay > 0 else None
     groups = policy.parameter_groups(tcfg)  # no decay on norms/biases/embeddings; backbone at lr_backbone
     for g in groups:

@@ -518,6 +518,67 @@ def test_depth_pretraining_runs_before_policy_training(tmp_path, capsys):
     assert "pretraining the depth net for 20 steps" in capsys.readouterr().err
 
 
+def test_a_frozen_depth_net_keeps_its_pretrained_weights_while_the_rest_trains(tmp_path, capsys):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=10, image_size=(32, 32), depth=True)
+    argv = [str(root), "--batch-size", "4", "--depth-pretrain-steps", "10", "--quiet", *SET_ARGS]
+
+    def weights(name: str, steps: int, *extra: str) -> dict[str, dict[str, torch.Tensor]]:
+        out = tmp_path / f"{name}.pt"
+        assert main([*argv, "--out", str(out), "--steps", str(steps), *extra]) == 0
+        sd = load_checkpoint(out).policy.state_dict()
+        return {
+            "depth": {k: v for k, v in sd.items() if k.startswith("depth_net.")},
+            "rest": {k: v for k, v in sd.items() if not k.startswith("depth_net.")},
+        }
+
+    frozen = ["--set", "freeze_depth_net=true"]
+    short, long = weights("short", 2, *frozen), weights("long", 8, *frozen)
+    trained = weights("trained", 8)
+    assert short["depth"] and all(torch.equal(v, long["depth"][k]) for k, v in short["depth"].items())
+    assert any(not torch.equal(v, short["rest"][k]) for k, v in long["rest"].items())  # the rest trained on
+    assert any(not torch.equal(v, short["depth"][k]) for k, v in trained["depth"].items())  # unfrozen: moves
+    # the 2D-only baseline has no depth net to freeze; a resume may not flip the setting (optimizer groups)
+    out = tmp_path / "none.pt"
+    assert (
+        main(
+            [
+                *argv[:1],
+                "--out",
+                str(out),
+                "--steps",
+                "2",
+                "--quiet",
+                *SET_ARGS,
+                *frozen,
+                "--set",
+                "fusion=none",
+            ]
+        )
+        == 2
+    )
+    assert "freeze_depth_net" in capsys.readouterr().err and not out.exists()
+    before = (tmp_path / "long.pt").read_bytes()
+    assert (
+        main(
+            [
+                str(root),
+                "--out",
+                str(tmp_path / "long.pt"),
+                "--resume",
+                "--steps",
+                "10",
+                "--quiet",
+                "--set",
+                "freeze_depth_net=false",
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "freeze_depth_net was True" in err and "resume with the run's own setting" in err
+    assert (tmp_path / "long.pt").read_bytes() == before
+
+
 def test_divergence_stops_with_the_step_and_last_checkpoint(dataset, tmp_path, capsys):
     out = tmp_path / "good.pt"
     argv = [str(dataset), "--out", str(out), "--batch-size", "2", "--quiet"]
