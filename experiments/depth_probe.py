@@ -14,7 +14,10 @@ frames, the median, min and max of:
 - ``similarity_rms_m``: RMS distance in metres to the true cloud after the best scale and translation;
 - ``chamfer_m``: symmetric Chamfer distance after the similarity alignment.
 
-Every checkpoint sees the same frames, so their figures compare directly. A checkpoint trained with one step
+Beside them, ``true_disparity`` gives the medians for the exact disparity 1 / z through the same
+normalisation and range: the floor a perfect relative-depth net would reach (the normalised cloud is not the
+metric one; the spread of its error is the price of an unknown scale and shift). Every checkpoint sees the
+same frames, so their figures compare directly. A checkpoint trained with one step
 after the depth pretraining (``nr3d-train ... --steps 1``) gives the geometry the pretraining left.
 """
 
@@ -98,6 +101,7 @@ def probe_checkpoint(
         raise ConfigError(f"{path}: the policy sees {tuple(cfg.image_size)} images; the frames are {size}")
     depth_range = (float(cfg.depth_range[0]), float(cfg.depth_range[1]))
     preds = [policy_disparity(ck.policy, rgb) for rgb, _, _ in scene]
+    floor = cloud_scores([1.0 / depth for _, depth, _ in scene], scene, depth_range)
     return {
         "checkpoint": str(path),
         "step": ck.step,
@@ -106,6 +110,7 @@ def probe_checkpoint(
         "cameras": list(cfg.cameras),
         "depth_range": list(depth_range),
         **cloud_scores(preds, scene, depth_range),
+        "true_disparity": {key: v["median"] for key, v in floor.items()},
     }
 
 

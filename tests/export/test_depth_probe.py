@@ -70,6 +70,9 @@ def test_a_checkpoint_is_scored_with_its_own_depth_net_and_range(dp, scene, tmp_
     assert row["depth_range"] == [0.5, 1.0] and row["branch_dropout"] == 0.5 and row["fusion"] == "add"
     want = dp.cloud_scores(preds, scene, (0.5, 1.0))
     assert {k: row[k] for k in want} == want
+    # the floor beside it: the exact disparity through the same range, far closer than an untrained net
+    assert row["true_disparity"]["spearman"] > 0.999
+    assert row["true_disparity"]["similarity_rms_m"] < want["similarity_rms_m"]["median"]
     # the range changes the cloud, so the project's default range would have given other figures
     assert dp.cloud_scores(preds, scene, (0.25, 1.0))["similarity_rms_m"] != want["similarity_rms_m"]
 
