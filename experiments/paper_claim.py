@@ -105,16 +105,21 @@ VARIANTS: dict[str, Variant] = {
             {"fusion": "add", "cameras": ["front"]},
             train_sets={"freeze_depth_net": True},
         ),
+        # both: the head has to act from F_3d on half the samples, and F_3d keeps the pretrained geometry
+        Variant(
+            "fused_bdfd_front",
+            "NoReal3D (add), 2D branch dropout 0.5, depth net frozen, front camera",
+            {"fusion": "add", "branch_dropout": 0.5, "cameras": ["front"]},
+            train_sets={"freeze_depth_net": True},
+        ),
     )
 }
 STAGES = ("record", "train", "export", "eval", "service", "phases")
 DEFAULT_STAGES = STAGES[:-1]  # "phases" (where episodes fail) is asked for by name
 ABLATIONS = ("concat", "cross_attn", "self_attn", "implicit", "paper_range", "pseudo3d", "fused_bd")
 ONE_CAMERA = ("fused_front", "2d_front")
-ONE_CAMERA_ABLATIONS = (
-    "fused_bd_front",
-    "fused_fd_front",
-)  # set against 2d_front (and fused_front) of their tree
+# set against 2d_front (and fused_front) of their tree
+ONE_CAMERA_ABLATIONS = ("fused_bd_front", "fused_fd_front", "fused_bdfd_front")
 
 
 # Channel widths halved from the tiny preset (CNN 32-64-128-128 -> 16-32-64-64, depth U-Net 16-32-64 -> 8-16-32):

@@ -56,10 +56,12 @@ def test_every_variant_config_is_one_nr3d_train_accepts_with_its_own_settings(pc
         cfg = config_from_dict(pc.variant_config("stack_cube", v, pc.Recipe(steps=30, seed=4)))
         assert (cfg.train.steps, cfg.train.seed) == (30, 4)
         assert cfg.policy.fusion == v.sets.get("fusion", "add")
-        # the frozen-depth variant alone keeps its depth net as the pretraining left it
-        assert cfg.train.freeze_depth_net is (name == "fused_fd_front")
+        # the frozen-depth variants alone keep their depth net as the pretraining left it
+        assert cfg.train.freeze_depth_net is (name in ("fused_fd_front", "fused_bdfd_front"))
         assert (cfg.train.depth_pretrain_steps > 0) is (cfg.policy.fusion != "none")
-    assert pc.VARIANTS["fused_fd_front"].sets == pc.VARIANTS["fused_front"].sets  # only the freezing differs
+    # only the freezing differs from the variant each is built on
+    assert pc.VARIANTS["fused_fd_front"].sets == pc.VARIANTS["fused_front"].sets
+    assert pc.VARIANTS["fused_bdfd_front"].sets == pc.VARIANTS["fused_bd_front"].sets
 
 
 def test_report_comes_from_the_records_alone(pc, tmp_path):
