@@ -3,25 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import functools
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import experiment_scripts
 import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[2]
-
 
 @pytest.fixture(scope="module")
 def bp():
-    spec = importlib.util.spec_from_file_location("branch_probe", REPO / "experiments" / "branch_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return experiment_scripts.load("branch_probe")
 
 
 def tiny_checkpoint(path: Path, fusion: str = "add", head: str = "act") -> Path:
@@ -80,14 +74,7 @@ def test_identical_frames_leave_mean_and_other_unchanged_but_not_zero(bp, tmp_pa
 
 
 def test_cli_renders_eval_layouts_and_refuses_a_2d_only_policy(tmp_path) -> None:
-    def run(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(
-            [sys.executable, str(REPO / "experiments" / "branch_probe.py"), *args],
-            capture_output=True,
-            text=True,
-            timeout=240,
-            cwd=REPO,
-        )
+    run = functools.partial(experiment_scripts.run, "branch_probe")
 
     r = run(str(tiny_checkpoint(tmp_path / "c.pt")), "--task", "touch_cube", "--frames", "3")
     assert r.returncode == 0, r.stderr[-2000:]

@@ -3,25 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import functools
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import experiment_scripts
 import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[2]
-
 
 @pytest.fixture(scope="module")
 def dp():
-    spec = importlib.util.spec_from_file_location("depth_probe", REPO / "experiments" / "depth_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return experiment_scripts.load("depth_probe")
 
 
 @pytest.fixture(scope="module")
@@ -78,14 +72,7 @@ def test_a_checkpoint_is_scored_with_its_own_depth_net_and_range(dp, scene, tmp_
 
 
 def test_cli_scores_every_checkpoint_on_the_same_frames_and_refuses_bad_ones(tmp_path) -> None:
-    def run(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(
-            [sys.executable, str(REPO / "experiments" / "depth_probe.py"), *args],
-            capture_output=True,
-            text=True,
-            timeout=240,
-            cwd=REPO,
-        )
+    run = functools.partial(experiment_scripts.run, "depth_probe")
 
     a = str(tiny_checkpoint(tmp_path / "a.pt"))
     b = str(tiny_checkpoint(tmp_path / "b.pt", depth_range=(0.5, 1.0)))
