@@ -525,7 +525,7 @@ def train(
         del pairs  # its resized depth maps are not needed for the rest of the run
         policy.train()
     if tcfg.freeze_depth_net:
-        # GroupNorm (and Depth Anything's LayerNorm) keep no running statistics: no gradient means no change
+        # the U-Net's GroupNorm keeps no running statistics: without a gradient nothing in it changes
         policy.depth_net.requires_grad_(False)
         if loaded is None and not tcfg.depth_pretrain_steps and pcfg.depth_model == "unet":
             say(
