@@ -12,6 +12,7 @@ a JSON parser and memcpy. Decoding validates everything and raises :class:`Proto
 from __future__ import annotations
 
 import json
+import math
 import struct
 import time
 from dataclasses import dataclass, field
@@ -218,7 +219,7 @@ def encode_frame(msg: FrameMessage) -> bytes:
         "type": "frame",
         "robot_id": msg.robot_id,
         "seq": _i64(msg.seq, "frame.seq"),
-        "stamp_ns": _i64(msg.stamp_ns, "frame.stamp_ns"),
+        "stamp_ns": _stamp(msg.stamp_ns),
         "state": _floats_list(msg.state, "state"),
         "images": images,
     }
@@ -229,13 +230,22 @@ def encode_frame(msg: FrameMessage) -> bytes:
     return _pack(KIND_FRAME, header, [im.data for im in msg.images])
 
 
+def _stamp(stamp_ns: Any) -> int:
+    v = _i64(stamp_ns, "frame.stamp_ns")
+    if v < 0:
+        raise ProtocolError(
+            f"frame 'stamp_ns' must be >= 0 (capture time, ns since the Unix epoch; 0 = unstamped), got {v}"
+        )
+    return v
+
+
 def decode_frame(buf: bytes | bytearray | memoryview) -> FrameMessage:
     kind, h, blobs = _unpack(buf)
     _kind_check(kind, KIND_FRAME)
     robot_id = h.get("robot_id", "")
     if not isinstance(robot_id, str):
         raise ProtocolError("robot_id must be a string")
-    seq, stamp = _int64(h, "seq", "frame"), _int64(h, "stamp_ns", "frame")
+    seq, stamp = _int64(h, "seq", "frame"), _stamp(_int64(h, "stamp_ns", "frame"))
     state = _finite_floats(h.get("state"), "state")
     ims = h.get("images")
     if not isinstance(ims, list) or not ims:
@@ -312,16 +322,32 @@ def decode_actions(buf: bytes | bytearray | memoryview) -> tuple[ActionChunk, di
     arr = np.frombuffer(bytes(blobs[0]), dtype="<f4").reshape(shape).astype(np.float32)
     if not np.all(np.isfinite(arr)):
         raise ProtocolError("action chunk contains NaN or infinite values")
-    timing = h.get("timing_ms", {})
+    timing = _timing(h.get("timing_ms", {}))
     chunk = ActionChunk(
         actions=arr,
         names=tuple(str(n) for n in names),
         seq=_int64(h, "seq", "actions"),
         frame_stamp_ns=_int64(h, "frame_stamp_ns", "actions"),
         model_id=str(h.get("model_id", "")),
-        timing_ms={str(k): float(v) for k, v in timing.items()} if isinstance(timing, dict) else {},
+        timing_ms=timing,
     )
     return chunk, h
+
+
+def _timing(t: Any) -> dict[str, float]:
+    """An actions message's ``timing_ms``: an object of finite milliseconds (absent or null: none)."""
+    if t is None:
+        return {}
+    if not isinstance(t, dict):
+        raise ProtocolError(f"actions 'timing_ms' must be an object of stage -> milliseconds, got {t!r}")
+    bad = {
+        k: v
+        for k, v in t.items()
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+    }
+    if bad:
+        raise ProtocolError(f"actions 'timing_ms' values must be finite numbers (milliseconds), got {bad!r}")
+    return {str(k): float(v) for k, v in t.items()}
 
 
 # --- errors ------------------------------------------------------------------------------------------------

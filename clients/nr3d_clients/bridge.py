@@ -241,17 +241,29 @@ class Bridge:
     def set_target(self, q: np.ndarray | Sequence[float], stamp_s: float | None = None) -> bool:
         """Offer a joint target (rad, config order). Returns False (and counts it) when ignored as stale.
 
-        Raises SafetyError for garbage (wrong length, NaN/inf): it never reaches the motors.
+        Raises SafetyError for garbage (not a flat list of ``n`` numbers, NaN/inf, a stamp that is no finite
+        time): it never reaches the motors, and a refused target leaves the current one as it was. The target
+        is copied, so a caller reusing its buffer cannot change what the bridge tracks.
         """
         try:
-            arr = np.asarray(q, dtype=np.float64).reshape(-1)  # (n_joints,)
+            raw = np.asarray(q)
         except (TypeError, ValueError) as e:
             raise SafetyError(f"target {q!r} is not a list of {self._n} numbers") from e
-        if arr.shape != (self._n,) or not np.all(np.isfinite(arr)):
+        if raw.dtype.kind not in "iuf" or raw.shape != (self._n,):  # no strings, bools, objects or 2-D arrays
+            raise SafetyError(
+                f"target of shape {raw.shape} and dtype {raw.dtype} refused: expected a flat list of {self._n}"
+                f" numbers, the joint positions {self.names}"
+            )
+        arr = raw.astype(np.float64, copy=True)  # (n_joints,)
+        if not np.all(np.isfinite(arr)):
             raise SafetyError(
                 f"target {arr.tolist()!r} refused: expected {self._n} finite joint positions {self.names}"
             )
-        if stamp_s is not None and not math.isfinite(stamp_s):
+        if stamp_s is not None and (
+            isinstance(stamp_s, bool)
+            or not isinstance(stamp_s, (int, float, np.integer, np.floating))
+            or not math.isfinite(stamp_s)
+        ):
             raise SafetyError(
                 f"target stamp_s={stamp_s!r} refused: expected a finite time on the bridge's clock"
             )
@@ -274,9 +286,14 @@ class Bridge:
             return True
 
     def tick(self, now_s: float | None = None) -> JointState:
-        """One control cycle (see the module docstring). Raises MotorError when a fault stops the arm."""
+        """One control cycle (see the module docstring). Raises MotorError when a fault stops the arm.
+
+        ``now_s`` (default: the bridge's clock) must be a finite number, else SafetyError and nothing is sent:
+        the watchdog and the velocity limit both measure time with it. A time before the last tick's (a clock
+        stepped back) counts as no time passed: the command stays where it was.
+        """
         with self._lock:
-            now = self.clock() if now_s is None else float(now_s)
+            now = self.clock() if now_s is None else self._checked_now(now_s)
             if self._mode == "idle":
                 raise MotorError("bridge not started: call start() first")
             if self._mode == "closed":  # a ticker still running after close(): the motors stay released
@@ -311,6 +328,16 @@ class Bridge:
             self._fb.update(fb)
             self._check(fb)
             return self.state
+
+    def _checked_now(self, now_s: float) -> float:
+        if isinstance(now_s, bool) or not isinstance(now_s, (int, float, np.integer, np.floating)):
+            raise SafetyError(
+                f"tick now_s={now_s!r} refused: expected a time in seconds on the bridge's clock"
+            )
+        now = float(now_s)
+        if not math.isfinite(now):
+            raise SafetyError(f"tick now_s={now_s!r} refused: expected a finite time on the bridge's clock")
+        return now
 
     def hold(self) -> None:
         """Drop the current target and hold the measured position (the watchdog keeps running)."""

@@ -27,6 +27,7 @@ import re
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -40,6 +41,10 @@ log = logging.getLogger(__name__)
 
 MergeMode = Literal["latest", "weighted", "ensemble"]
 MERGE_MODES: tuple[str, ...] = ("latest", "weighted", "ensemble")
+STATS_WINDOW = 100_000  # samples kept of each timing series (about 55 min at 30 Hz)
+# a wall clock that disagrees with the monotonic tick schedule by more than this has been stepped (set by NTP or
+# by hand): the plan's times are wall-clock, so the grid is re-anchored and the plan dropped
+CLOCK_STEP_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -120,9 +125,15 @@ class ExecutorStats:
     chunks_stale: int = 0  # chunks that arrived with nothing fresh left to run
     request_errors: int = 0
     last_error: str = ""
-    late_ms: list[float] = field(default_factory=list)
-    work_ms: list[float] = field(default_factory=list)  # how long each tick's work took (on_tick included)
-    latency_ms: list[float] = field(default_factory=list)  # frame capture -> chunk merged
+    clock_steps: int = 0  # wall-clock jumps (e.g. NTP setting the clock) that re-anchored the tick grid
+    # the last STATS_WINDOW samples of each (a run of days must not grow without bound)
+    late_ms: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    work_ms: deque[float] = field(
+        default_factory=lambda: deque(maxlen=STATS_WINDOW)
+    )  # a tick's work, on_tick too
+    latency_ms: deque[float] = field(
+        default_factory=lambda: deque(maxlen=STATS_WINDOW)
+    )  # capture -> chunk merged
 
     def summary(self) -> dict[str, float | int | str]:
         late = np.asarray(self.late_ms or [0.0])
@@ -138,6 +149,7 @@ class ExecutorStats:
             "chunks": self.chunks,
             "chunks_stale": self.chunks_stale,
             "request_errors": self.request_errors,
+            "clock_steps": self.clock_steps,
             "jitter_ms_p50": float(np.percentile(late, 50)),
             "jitter_ms_p99": float(np.percentile(late, 99)),
             "jitter_ms_max": float(late.max()),
@@ -239,6 +251,12 @@ class ChunkExecutor:
                 f" {list(self.spec.action_names)}; refusing it"
             )
         max_age_ns = self.config.max_frame_age_s * 1e9
+        if frame_stamp_ns - now > max_age_ns:  # else its first step would repeat until the stamp comes round
+            raise Nr3dError(
+                f"executor: the chunk's frame is stamped {(frame_stamp_ns - now) / 1e9:.3f} s ahead of this"
+                f" host's clock (more than max_frame_age_s={self.config.max_frame_age_s}); refusing it:"
+                " synchronise the camera's and this host's clocks"
+            )
         with self._lock:
             if self._t0_ns is None:
                 self._t0_ns = now
@@ -485,7 +503,22 @@ class ChunkExecutor:
                 deadline += skipped * period
                 late -= skipped * period
             # the plan's tick times are wall-clock: keep tick k at wall_base + (k - base) * period
-            self.step(now_ns=wall_base + (self._tick - base_tick) * period + late, late_ms=late / 1e6)
+            wall = wall_base + (self._tick - base_tick) * period + late
+            actual = self._clock_ns()
+            if abs(actual - wall) > CLOCK_STEP_S * 1e9:
+                # frames are stamped with the new clock: a plan on the old grid would run nothing (a step
+                # forward) or run actions late (back); hold until the next chunk on the new grid
+                log.warning(
+                    "executor: the wall clock jumped %+.3f s; re-anchoring the tick grid, plan dropped",
+                    (actual - wall) / 1e9,
+                )
+                self.stats.clock_steps += 1
+                with self._lock:
+                    base_tick, wall_base = self._tick, actual - late
+                    self._t0_ns = wall_base - base_tick * period
+                    self._plan.clear()
+                wall = actual
+            self.step(now_ns=wall, late_ms=late / 1e6)
             self.stats.work_ms.append((time.monotonic_ns() - now_mono) / 1e6)
             deadline += period
             if until is not None and until():

@@ -583,7 +583,10 @@ def export_checkpoint(
             f" ({nonfinite[:3]}): its training diverged; export an earlier checkpoint"
         )
     extra: dict[str, Any] = {"checkpoint": ckpt_path.name, "checkpoint_step": int(loaded.step)}
-    defaults = fov_default_intrinsics(loaded.extra.get("recipe"), loaded.policy.spec())
+    try:
+        defaults = fov_default_intrinsics(loaded.extra.get("recipe"), loaded.policy.spec())
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {e}") from e
     if defaults is not None:
         extra["default_intrinsics"] = defaults
     return export_policy(
@@ -598,7 +601,8 @@ def fov_default_intrinsics(recipe: Any, spec: PolicySpec) -> dict[str, list[list
     it, it would build a square-pixel pinhole at the input size from ``fov_deg``, while nr3d-train built the
     pinhole at each camera's stored size and scaled x and y separately to the input size: a 480x640 camera
     trained at 224x224 has fx = 0.75 fy, not fx = fy. None for intrinsics from the dataset (clients send their
-    own), for checkpoints that record none (older trainers) and for policies that ignore intrinsics."""
+    own), for checkpoints that record none (older trainers) and for policies that ignore intrinsics. ValueError
+    for a recipe that says ``fov`` but holds no usable matrix for a camera."""
     if not spec.intrinsics_required or not isinstance(recipe, dict):
         return None
     if recipe.get("intrinsics_source") != "fov" or not isinstance(recipe.get("intrinsics"), dict):
@@ -607,8 +611,9 @@ def fov_default_intrinsics(recipe: Any, spec: PolicySpec) -> dict[str, list[list
     for c in spec.camera_names:
         k = np.asarray(recipe["intrinsics"].get(c, ()), dtype=np.float64)
         if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise ExportError(
-                f"the checkpoint's recipe has no valid 3x3 training intrinsics for camera {c!r} (got {k.tolist()})"
+            raise ValueError(
+                f"its recipe has no valid 3x3 training intrinsics for camera {c!r} (got {k.tolist()}); expected"
+                " a finite matrix with positive focal lengths, as nr3d-train records"
             )
         out[c] = k.tolist()
     return out
@@ -623,7 +628,7 @@ def export_tiny_for_tests(
     verify: bool = False,
     **policy_overrides: Any,
 ) -> Path:
-    """A tiny untrained policy, saved as a checkpoint and exported: ``out_dir/tiny_<head>_<intrinsics>.onnx``.
+    """A tiny untrained policy, saved as a checkpoint and exported: ``out_dir/tiny_<head>_<intrinsics>[_<fusion>]_s<seed>.onnx``.
 
     For tests (the service's included): seconds on two cores. ``policy_overrides`` go to the tiny preset's
     PolicyConfig (e.g. ``state_names=()``).

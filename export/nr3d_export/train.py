@@ -747,8 +747,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("dataset", help="LeRobot v3.0 dataset directory")
     ap.add_argument(
         "--config",
-        help="preset name (tiny, tiny_diffusion, resnet18_224, paper) or JSON file; default tiny"
-        " (with --resume: the checkpoint's config)",
+        help="preset name (tiny, tiny_diffusion, resnet18_224, paper) or JSON file; default tiny."
+        " Not with --resume, which keeps the checkpoint's config (training settings change with --set)",
     )
     ap.add_argument("--out", required=True, help="checkpoint path to write (the loss plot goes beside it)")
     ap.add_argument("--steps", type=int, help="total optimisation steps (with --resume: the new total)")

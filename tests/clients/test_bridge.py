@@ -226,6 +226,41 @@ def test_stale_and_garbage_targets_are_ignored_and_never_move_the_arm(arm):
     np.testing.assert_allclose(arm.q, Q0 + 0.05, atol=0.01)
 
 
+def test_a_refused_target_changes_nothing_even_when_the_caller_reuses_its_buffer(arm: Arm) -> None:
+    """The bridge tracks a copy: a caller that writes NaN into the array it passed (and is refused for it)
+    leaves the accepted target and the motor commands as they were. Arrays of the wrong shape, strings and
+    bools are refused, never flattened or parsed."""
+    arm.bridge.start()
+    buf = Q0 + 0.05
+    assert arm.bridge.set_target(buf, stamp_s=arm.t) is True
+    buf[:] = math.nan
+    with pytest.raises(SafetyError, match="refused"):
+        arm.bridge.set_target(buf, stamp_s=arm.t)
+    st = arm.cycle(10)
+    assert st.mode == "tracking" and _statuses(arm) == [mit.STATUS_ENABLED] * 6
+    np.testing.assert_allclose(st.commanded, Q0 + 0.05, atol=1e-6)
+    for bad in (np.zeros((2, 3)), [[0.0]] * 6, ["0.1"] * 6, [True] * 6, np.zeros(6, dtype=object)):
+        with pytest.raises(SafetyError, match="expected a flat list of 6 numbers"):
+            arm.bridge.set_target(bad)
+    with pytest.raises(SafetyError, match="stamp_s='now'"):
+        arm.bridge.set_target(Q0, stamp_s="now")  # type: ignore[arg-type]
+    np.testing.assert_allclose(arm.cycle().commanded, Q0 + 0.05, atol=1e-6)
+
+
+def test_a_tick_at_a_time_that_is_no_number_sends_nothing(arm: Arm) -> None:
+    """tick(now_s=nan) would pass every watchdog comparison and drop the velocity limit: it is refused before
+    any frame goes out, and the next good tick carries on."""
+    arm.bridge.start()
+    arm.bridge.set_target(Q0 + 0.05)
+    arm.cycle(3)
+    arm.sniffed()
+    for bad in (math.nan, math.inf, "1.0", True):
+        with pytest.raises(SafetyError, match="tick now_s="):
+            arm.bridge.tick(now_s=bad)  # type: ignore[arg-type]
+    assert arm.sniffed() == []  # not one CAN frame
+    assert arm.cycle().mode == "tracking"
+
+
 def test_a_motor_fault_stops_the_whole_arm_and_names_the_motor(arm):
     arm.bridge.start()
     arm.bridge.set_target(Q0 + 0.2)

@@ -462,3 +462,51 @@ def test_a_chunk_that_answers_another_frame_is_refused():
     recs = tick(ex, clock, 5)
     assert all(r.action is None for r in recs) and sent == []
     assert ex.stats.request_errors >= 1 and "answers the frame captured" in ex.stats.last_error
+
+
+def test_a_chunk_from_a_frame_stamped_in_the_future_is_refused_not_repeated():
+    """A camera whose clock runs a minute ahead: its chunk's first step would be repeated for a minute (and a
+    stamp far enough ahead would fill the plan without end). More than max_frame_age_s ahead is refused with
+    the reason; a small skew is accepted."""
+    clock, sent = Clock(), []
+    spec = make_spec()
+    ex = make_executor(TaggedPolicy(spec), clock, sent, max_frame_age_s=0.5)
+    ahead = ActionChunk(actions=np.zeros((10, 2), np.float32), names=("a", "b"))
+    with pytest.raises(Exception, match=r"stamped 60\.000 s ahead"):
+        ex.add_chunk(ahead, T0 + 60 * 10**9, now_ns=T0)
+    assert ex.add_chunk(ahead, T0 + 10**8, now_ns=T0) > 0  # 0.1 s of skew still runs
+
+    skewed = ChunkExecutor(
+        TaggedPolicy(spec),
+        lambda: Observation(images={}, state=np.zeros(2), stamp_ns=clock() + 60 * 10**9),
+        sent.append,
+        ExecutorConfig(),
+        clock_ns=clock,
+    )
+    tick(skewed, clock, 5)
+    assert sent == [] and skewed.stats.request_errors >= 1 and "ahead" in skewed.stats.last_error
+
+
+def test_a_wall_clock_step_re_anchors_the_ticker_and_chunks_keep_running():
+    """The host's wall clock jumps an hour forward mid-run (NTP on a board with no real-time clock): frames
+    are stamped with the new clock, so a tick grid left on the old one would file every chunk an hour ahead
+    and the arm would stop for good. The ticker notices, re-anchors once, and the chunks run again."""
+    spec = make_spec(chunk=15)
+    offset = [0]
+    clock = lambda: time.time_ns() + offset[0]  # noqa: E731
+    sent: list[np.ndarray] = []
+    ex = ChunkExecutor(
+        TaggedPolicy(spec, delay_s=0.02),
+        lambda: Observation(images={}, state=np.zeros(2), stamp_ns=clock()),
+        sent.append,
+        ExecutorConfig(merge="latest", max_frame_age_s=0.6),
+        clock_ns=clock,
+    )
+    ex.start(duration_s=1.2)
+    time.sleep(0.4)
+    before = len(sent)
+    offset[0] = 3600 * 10**9
+    time.sleep(1.0)
+    ex.stop()
+    assert before > 0 and ex.stats.clock_steps == 1
+    assert len(sent) - before >= 10, (before, len(sent))  # about 24 ticks were left after the jump

@@ -674,6 +674,34 @@ def test_a_checkpoint_with_nan_weights_is_refused_not_exported(
         assert not (tmp_path / "diverged.onnx").exists()
 
 
+def test_a_fov_recipe_without_usable_intrinsics_is_bad_input_not_a_failed_check(
+    tmp_path: Path, capsys
+) -> None:
+    """A checkpoint whose recipe says its intrinsics came from ``--fov`` but holds a broken matrix is a bad
+    checkpoint (exit 2, named in the message), and no model is written; a usable one becomes the default."""
+    cfg = small_config("act")
+    policy = make_policy(cfg)
+    cam, *others = cfg.policy.cameras
+    good = [[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]]
+    rest = {c: good for c in others}
+    for name, k in (("zero", [[0.0] * 3] * 3), ("nan", [[float("nan")] * 3] * 3), ("short", [1.0, 2.0])):
+        ckpt = tmp_path / f"{name}.pt"
+        save_checkpoint(
+            ckpt, policy, cfg, extra={"recipe": {"intrinsics_source": "fov", "intrinsics": {cam: k, **rest}}}
+        )
+        rc = main([str(ckpt), "--no-verify"])
+        err = capsys.readouterr().err
+        assert rc == 2, (name, err)
+        assert str(ckpt) in err and "training intrinsics" in err and repr(cam) in err, err
+        assert not (tmp_path / f"{name}.onnx").exists()
+    ckpt = tmp_path / "good.pt"
+    save_checkpoint(
+        ckpt, policy, cfg, extra={"recipe": {"intrinsics_source": "fov", "intrinsics": {cam: good, **rest}}}
+    )
+    assert main([str(ckpt), "--no-verify"]) == 0
+    assert read_spec(tmp_path / "good.onnx").extra["default_intrinsics"][cam] == good
+
+
 def test_verification_without_any_parity_source_is_refused(checkpoint: Path, tmp_path: Path, capsys) -> None:
     rc = main([str(checkpoint), "--random-samples", "0"])
     assert rc == 2 and "no parity check" in capsys.readouterr().err

@@ -174,6 +174,8 @@ GOOD_HEADER = {
         (_raw(dict(GOOD_HEADER, seq="1"), b"abc"), "seq must be an integer"),
         (_raw(dict(GOOD_HEADER, seq=2**63), b"abc"), "seq must fit a signed 64-bit"),  # what a C++ peer reads
         (_raw(dict(GOOD_HEADER, stamp_ns=-(2**63) - 1), b"abc"), "stamp_ns must fit a signed 64-bit"),
+        # only 0 means unstamped: a negative stamp would skip the service's staleness check
+        (_raw(dict(GOOD_HEADER, stamp_ns=-5), b"abc"), "'stamp_ns' must be >= 0"),
         (_raw(dict(GOOD_HEADER, intrinsics={"f": [1, 2, 3]}), b"abc"), "9 numbers"),
         (_raw(GOOD_HEADER, b"abc", kind=2), "expected a frame message"),
     ],
@@ -183,7 +185,11 @@ def test_malformed_frames_are_refused_with_the_reason(buf: bytes, match: str) ->
         decode_frame(buf)
 
 
-def test_encoder_refuses_non_finite_state() -> None:
+def test_encoder_refuses_non_finite_state_and_negative_stamps() -> None:
+    f = _frame()
+    f.stamp_ns = -1
+    with pytest.raises(ProtocolError, match="'stamp_ns' must be >= 0"):
+        encode_frame(f)
     f = _frame()
     f.state = np.array([np.inf], np.float32)
     with pytest.raises(ProtocolError, match="NaN or infinite"):
@@ -213,6 +219,12 @@ def _joints_with(**fields: object) -> bytes:
         (decode_actions, _actions_with({"names": ["a"]}, bytes(8)), "must list 2 names"),
         (decode_actions, _actions_with({"dtype": "float64"}, bytes(8)), "dtype 'float64' not supported"),
         (decode_actions, _actions_with({"shape": [2, 0]}, bytes(0)), "positive integers"),
+        # timing_ms reaches the client's logs and metrics: a ProtocolError, never a TypeError in a callback
+        (decode_actions, _actions_with({"timing_ms": "fast"}, bytes(8)), "'timing_ms' must be an object"),
+        (decode_actions, _actions_with({"timing_ms": [1]}, bytes(8)), "'timing_ms' must be an object"),
+        (decode_actions, _actions_with({"timing_ms": {"total": "fast"}}, bytes(8)), "finite numbers"),
+        (decode_actions, _actions_with({"timing_ms": {"total": float("nan")}}, bytes(8)), "finite numbers"),
+        (decode_actions, _actions_with({"timing_ms": {"total": True}}, bytes(8)), "finite numbers"),
         # each joint one position: a short list would shift every joint after the gap
         (decode_joints, _joints_with(positions=[0.0]), "positions must have 2 numbers, got 1"),
         (decode_joints, _joints_with(velocities=[0.0, 1.0, 2.0]), "velocities must have 2 numbers"),
