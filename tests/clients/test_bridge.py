@@ -810,6 +810,16 @@ def test_motor_ids_that_would_hear_each_other_are_refused():
         bridge_config_from_dict({"motors": motors})
     with pytest.raises(ConfigError, match="master_id=0x7FF is reserved"):
         bridge_config_from_dict({"motors": [{"name": "shoulder_pan", "can_id": 1, "master_id": 0x7FF}]})
+    # one reply id for two Damiao motors whose ids share the low nibble their replies carry: 0x11's state
+    # would be read as 0x01's
+    shared = [
+        {"name": "shoulder_pan", "can_id": 0x01, "master_id": 0x30},
+        {"name": "shoulder_lift", "can_id": 0x11, "master_id": 0x30},
+    ]
+    with pytest.raises(ConfigError, match=r"both answer on master_id 0x30 with the same id 0x1"):
+        bridge_config_from_dict({"motors": shared})
+    shared[1]["can_id"] = 0x12  # told apart by the nibble: accepted
+    assert len(bridge_config_from_dict({"motors": shared}).motors) == 2
 
 
 def test_a_failed_restart_of_a_running_arm_releases_every_motor(arm):

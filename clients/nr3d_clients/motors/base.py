@@ -164,6 +164,19 @@ def check_motor_ids(motors: Sequence[MotorSpec]) -> None:
             f"motor ids overlap: {', '.join(clash)}; a motor would execute another's replies as commands"
             " (use distinct command and reply ids, e.g. reply = id + 0x10)"
         )
+    # Motors that answer on one master id are told apart by the id in the reply: Damiao's low nibble, CubeMars'
+    # id byte. Two whose ids agree there would have each other's state credited to the first.
+    seen: dict[tuple[int, int], MotorSpec] = {}
+    for m in motors:
+        mask = 0xF if get_protocol(m.protocol).has_status else 0xFF
+        other = seen.setdefault((m.master_id, m.can_id & mask), m)
+        if other is not m:
+            raise ConfigError(
+                f"motors {other.name!r} (can_id {other.can_id:#x}) and {m.name!r} (can_id {m.can_id:#x}) both"
+                f" answer on master_id {m.master_id:#x} with the same id {m.can_id & mask:#x} in their replies"
+                f" ({m.protocol} replies carry can_id & {mask:#x}): their states could not be told apart; give"
+                " them distinct master ids"
+            )
 
 
 class MotorBus:
