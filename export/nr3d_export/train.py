@@ -41,7 +41,7 @@ from nr3d_export.data.torch_dataset import (
     dataset_intrinsics,
     stats_to_torch,
 )
-from nr3d_export.fileio import atomic_write
+from nr3d_export.fileio import atomic_write, dir_write_problem
 from nr3d_export.model.policy import Nr3dPolicy, build_policy
 from nr3d_serve.errors import CheckpointError, ConfigError, DatasetError, Nr3dError
 
@@ -341,6 +341,22 @@ def _flush_denormals_while_training(fn: Callable[..., Any]) -> Callable[..., Any
 
 
 @_flush_denormals_while_training
+def check_out_path(out: Path, keep_best: bool = False) -> None:
+    """ConfigError, before the dataset is decoded, when the checkpoint (or the loss plot or best weights beside
+    it) could not be written: an hour of training must not end in a failed first save."""
+    for p in (out, plot_path_for(out), *([best_path_for(out)] if keep_best else [])):
+        if p.is_dir():
+            raise ConfigError(
+                f"--out {str(out)!r}: {str(p)!r} is a directory; expected the path of a checkpoint file"
+            )
+    problem = dir_write_problem(out.parent)
+    if problem is not None:
+        raise ConfigError(
+            f"--out {str(out)!r}: its directory {str(out.parent)!r} {problem}; expected a directory to write the"
+            " checkpoint into"
+        )
+
+
 def train(
     dataset: str | os.PathLike[str],
     cfg: Nr3dConfig | None,
@@ -373,6 +389,7 @@ def train(
     resume from). Written at each validation that improves on every earlier one, a resumed run's included.
     """
     out = Path(out)
+    check_out_path(out, keep_best)
     distributed, rank, world, local_rank = _dist_env()
 
     def say(msg: str) -> None:

@@ -506,6 +506,17 @@ def test_bad_input_exits_2_with_a_message(dataset, tmp_path, capsys):
         main([str(dataset), "--out", out, "--steps", "many"])
     assert e.value.code == 2
     assert not (tmp_path / "x.pt").exists()
+    # an --out that could never be saved is refused before the dataset is decoded, not after training
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "afile").write_text("")
+    for bad, msg in (
+        (tmp_path / "adir", "is a directory"),
+        (tmp_path / "afile" / "x.pt", "is not a directory"),
+    ):
+        code, err = run(str(dataset), "--out", str(bad))
+        assert code == 2 and msg in err and "decoding" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("a")) == ["adir", "afile"]
+    assert list((tmp_path / "adir").iterdir()) == []
 
 
 def test_depth_pretraining_runs_before_policy_training(tmp_path, capsys):
