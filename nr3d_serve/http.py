@@ -405,7 +405,14 @@ def _act_multipart(service: Service, parts: dict[str, bytes]) -> tuple[ActionChu
     policy = service.policy
     spec = policy.spec
     if "state" in parts:
-        state = _numbers(_json_part(parts, "state"), "state").reshape(-1)
+        state = _numbers(_json_part(parts, "state"), "state")
+        if (
+            state.ndim != 1
+        ):  # a nested list is no state vector, however many numbers it holds (as on the wire)
+            raise InputError(
+                f"state must be a flat JSON array of {spec.state_dim} numbers {list(spec.state_names)}, got an"
+                f" array of shape {list(state.shape)}"
+            )
     elif spec.state_dim == 0:
         state = np.zeros(0, np.float32)
     else:

@@ -250,7 +250,12 @@ def decode_frame(buf: bytes | bytearray | memoryview) -> FrameMessage:
     ims = h.get("images")
     if not isinstance(ims, list) or not ims:
         raise ProtocolError("frame must carry a non-empty 'images' list")
+    if len(ims) > len(blobs):  # each image has a blob of its own: refused before anything is copied
+        raise ProtocolError(
+            f"frame lists {len(ims)} images but carries {len(blobs)} blobs; expected one blob per image"
+        )
     images = []
+    used: set[int] = set()
     for i, e in enumerate(ims):
         if not isinstance(e, dict) or not isinstance(e.get("camera"), str):
             raise ProtocolError(f"images[{i}] must be an object with a 'camera' name")
@@ -262,6 +267,11 @@ def decode_frame(buf: bytes | bytearray | memoryview) -> FrameMessage:
         b = _int(e, "blob", f"images[{i}]")
         if not 0 <= b < len(blobs):
             raise ProtocolError(f"images[{i}] refers to blob {b}, but the message has {len(blobs)}")
+        if b in used:
+            raise ProtocolError(
+                f"images[{i}] refers to blob {b}, which an earlier image uses; expected one blob per image"
+            )
+        used.add(b)
         hh, ww = _opt_int(e, "height", f"images[{i}]"), _opt_int(e, "width", f"images[{i}]")
         if enc == "rgb8" and (hh <= 0 or ww <= 0 or hh * ww * 3 != len(blobs[b])):
             raise ProtocolError(

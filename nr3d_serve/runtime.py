@@ -21,7 +21,7 @@ import os
 import struct
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -215,9 +215,9 @@ def frame_to_observation(
     (``jpeg_scale``), and the intrinsics sent for them are scaled to the decoded size.
     """
     names = [im.camera for im in frame.images]
-    dup = sorted({n for n in names if names.count(n) > 1})
+    dup = sorted(n for n, c in Counter(names).items() if c > 1)
     if dup:
-        raise InputError(f"camera(s) {dup} appear more than once in the frame")
+        raise InputError(f"camera(s) {_clip(dup)} appear more than once in the frame")
     if cameras is not None:
         check_cameras(names, cameras)
 
@@ -572,7 +572,10 @@ class OnnxPolicy:
             if k.shape != (3, 3):
                 raise InputError(f"intrinsics for camera {name!r} must be 3x3, got shape {k.shape}")
             check_intrinsics(k, f"intrinsics for camera {name!r}")
-            return scale_intrinsics(k, w / w0, h / h0)  # K was for the image as sent (h0 x w0)
+            scaled = scale_intrinsics(k, w / w0, h / h0)  # K was for the image as sent (h0 x w0)
+            # upscaling a small image can push a float32-sized focal length to inf: checked again as the model sees it
+            check_intrinsics(scaled, f"intrinsics for camera {name!r} scaled to the model's {h}x{w} input")
+            return scaled
         if self._default_k is not None:
             return self._default_k[name]
         if self.spec.intrinsics_required:
@@ -643,5 +646,11 @@ def check_cameras(given: Iterable[str], expected: Sequence[str]) -> None:
     missing = [n for n in expected if n not in given]
     if unknown or missing:
         raise InputError(
-            f"cameras do not match the policy: missing {missing}, unknown {unknown}; expected {list(expected)}"
+            f"cameras do not match the policy: missing {missing}, unknown {_clip(unknown)}; expected {list(expected)}"
         )
+
+
+def _clip(names: Sequence[str], n: int = 8) -> str:
+    """At most ``n`` client-supplied names for an error message (a frame may carry thousands)."""
+    shown = [s[:64] for s in names[:n]]
+    return f"{shown}" if len(names) <= n else f"{shown} and {len(names) - n} more"

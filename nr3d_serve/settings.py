@@ -158,6 +158,9 @@ class Settings(BaseSettings):
         for r in v:
             if not ROBOT_ID_RE.fullmatch(r):
                 raise ValueError(f"robot id {r!r} may only use letters, digits, '_', '-', '.'")
+        twice = sorted({r for r in v if v.count(r) > 1})  # a handful of ids: quadratic is nothing here
+        if twice:
+            raise ValueError(f"robot id(s) {twice} listed more than once; each robot would be served twice")
         return v
 
     @field_validator("model", "zenoh_config", mode="before")
@@ -174,6 +177,13 @@ class Settings(BaseSettings):
         # an empty value (compose's ${TOKEN} with TOKEN unset) would otherwise accept an empty bearer token
         if v is not None and not v.get_secret_value().strip():
             raise ValueError("is set but empty: give a token, or unset the variable to serve without one")
+        if v is not None and not re.fullmatch(r"[\x21-\x7e]+", v.get_secret_value()):
+            # HTTP strips a header's surrounding whitespace and carries only ASCII reliably: no client could send
+            # such a token, and every request would get 401
+            raise ValueError(
+                "may only hold visible ASCII characters, no spaces or line breaks (a secret file's trailing"
+                " newline?); expected a bearer token such as the output of `openssl rand -hex 32`"
+            )
         return v
 
     @field_validator("instance")

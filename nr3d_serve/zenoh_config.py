@@ -72,14 +72,31 @@ def build_zenoh_config(
 
 
 def config_from_settings(settings: Any) -> zenoh.Config:
-    """The service's zenoh config from its :class:`nr3d_serve.settings.Settings`."""
-    return build_zenoh_config(
+    """The service's zenoh config from its :class:`nr3d_serve.settings.Settings`.
+
+    Zenoh reassembles each message whole before a callback sees it, up to 1 GiB by default: the service's
+    session takes none much over ``max_body_bytes`` (``RX_MAX_KEY``; a lower value in a config file stays).
+    A larger one is dropped by zenoh, the link stays up, and its querier gets no reply.
+    """
+    conf = build_zenoh_config(
         mode=settings.zenoh_mode,
         listen=settings.zenoh_listen,
         connect=settings.zenoh_connect,
         config_file=settings.zenoh_config,
         multicast=settings.zenoh_multicast,
     )
+    cap = int(settings.max_body_bytes) + RX_SLACK_BYTES
+    try:
+        current = int(json.loads(conf.get_json(RX_MAX_KEY)))
+    except (ValueError, TypeError):  # unset or unreadable: ours applies
+        current = None
+    if current is None or current > cap:
+        set_key(conf, RX_MAX_KEY, cap)
+    return conf
+
+
+RX_MAX_KEY = "transport/link/rx/max_message_size"
+RX_SLACK_BYTES = 64 * 1024  # the key expression, encoding and attachment beside a payload of max_body_bytes
 
 
 def set_key(conf: zenoh.Config, key: str, value: Any) -> None:

@@ -44,6 +44,7 @@ ACTIONS_QOS: dict[str, Any] = {
 # given to Query.reply): the clients query at INTERACTIVE_HIGH.
 REPLY_QOS: dict[str, Any] = {"express": True}
 MAX_PUBLISHERS = 256  # actions publishers kept declared (one per robot streaming frames)
+QUEUED_PER_WORKER = 4  # queries and frame workers waiting or running, per NR3D_ZENOH_WORKERS thread
 
 
 def robot_of(key: str) -> str:
@@ -70,6 +71,10 @@ class ZenohNode:
         self._lock = threading.Lock()
         self._closing = threading.Event()  # set by close(): queued queries are answered 'unavailable'
         self._busy: set[str] = set()  # robots with a frame in flight
+        # queries and frame workers submitted and not finished: the pool's own queue has no bound, and each
+        # holds its message (up to NR3D_MAX_BODY_BYTES); past the bound new work is refused 'unavailable'
+        self._queued = 0
+        self._max_queued = QUEUED_PER_WORKER * settings.zenoh_workers
         self._pending: dict[str, bytes] = {}  # robot -> newest frame waiting (newest wins)
         # robot -> its actions publisher, least recently used first; with NR3D_ROBOTS=* any key a peer
         # publishes on names a robot, so the oldest is released past MAX_PUBLISHERS
@@ -154,19 +159,61 @@ class ZenohNode:
         return encode_error(ErrorMessage(code, message, seq, robot))
 
     # -- queryable: request/reply
+    def _take_slot(self) -> bool:
+        with self._lock:
+            if self._queued >= self._max_queued:
+                return False
+            self._queued += 1
+            return True
+
+    def _free_slot(self) -> None:
+        with self._lock:
+            self._queued -= 1
+
     def _on_query(self, query: zenoh.Query) -> None:
         self.metrics.zenoh_messages.labels("act").inc()
+        key = str(query.key_expr)
+        size = len(query.payload) if query.payload is not None else 0
+        refusal = None
+        if size > self.settings.max_body_bytes:  # answered before the payload is copied or queued
+            refusal = self._error(
+                robot_of(key),
+                "bad_request",
+                f"message of {size} bytes exceeds the limit of {self.settings.max_body_bytes}",
+                None,
+                "act",
+            )
+        elif not self._take_slot():
+            refusal = self._error(
+                robot_of(key),
+                "unavailable",
+                f"service busy: {self._max_queued} requests already waiting; retry shortly",
+                None,
+                "act",
+            )
+        if refusal is not None:
+            try:
+                query.reply(key, refusal, **REPLY_QOS)
+            finally:
+                query.drop()
+            return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            self._pool.submit(self._answer, query, str(query.key_expr), payload)
+            self._pool.submit(self._answer, query, key, payload)
         except RuntimeError:  # pool shut down: the service is stopping
+            self._free_slot()
             query.reply(query.key_expr, encode_error(ErrorMessage("unavailable", "service is shutting down")))
 
     def _answer(self, query: zenoh.Query, key: str, payload: bytes) -> None:
-        if self._closing.is_set():  # queued when close() began: a reply that says so, without the inference
-            out = self._error(robot_of(key), "unavailable", "service is shutting down", None, "act")
-        else:
-            out = self.process(robot_of(key), payload, "act")
+        try:
+            if (
+                self._closing.is_set()
+            ):  # queued when close() began: a reply that says so, without the inference
+                out = self._error(robot_of(key), "unavailable", "service is shutting down", None, "act")
+            else:
+                out = self.process(robot_of(key), payload, "act")
+        finally:
+            self._free_slot()
         try:
             query.reply(key, out, **REPLY_QOS)
         except Exception as e:  # the querier gave up (timeout): nothing to answer any more
@@ -189,6 +236,18 @@ class ZenohNode:
                 robot, "bad_request", f"frame on {str(sample.key_expr)!r}: not one robot's key", None, "frame"
             )
             return
+        size = len(sample.payload)
+        if (
+            size > self.settings.max_body_bytes
+        ):  # dropped before it is copied or kept as a robot's pending frame
+            self._error(
+                robot,
+                "bad_request",
+                f"message of {size} bytes exceeds the limit of {self.settings.max_body_bytes}",
+                None,
+                "frame",
+            )
+            return
         payload = sample.payload.to_bytes()
         with self._lock:
             if robot in self._busy:
@@ -196,11 +255,35 @@ class ZenohNode:
                     self.metrics.superseded.inc()
                 self._pending[robot] = payload
                 return
-            self._busy.add(robot)
-        with contextlib.suppress(RuntimeError):  # the pool is shut down: the service is stopping
+            if (
+                self._queued >= self._max_queued
+            ):  # many robots at once (NR3D_ROBOTS=*): this frame waits for none
+                busy = True
+            else:
+                busy = False
+                self._queued += 1
+                self._busy.add(robot)
+        if busy:
+            self._error(
+                robot,
+                "unavailable",
+                f"service busy: {self._max_queued} requests already waiting",
+                None,
+                "frame",
+            )
+            return
+        try:
             self._pool.submit(self._frame_worker, robot, payload)
+        except RuntimeError:  # the pool is shut down: the service is stopping
+            self._free_slot()
 
     def _frame_worker(self, robot: str, payload: bytes | None) -> None:
+        try:
+            self._frame_loop(robot, payload)
+        finally:
+            self._free_slot()
+
+    def _frame_loop(self, robot: str, payload: bytes | None) -> None:
         while payload is not None and not self._closing.is_set():
             out = self.process(robot, payload, "frame")
             try:

@@ -201,6 +201,7 @@ def _bad_requests() -> list[tuple[str, dict, int, str]]:
         ("inf state", _raw_state(good, "[Infinity, 0, 0, 0, 0, 0]"), 422, "NaN or infinite"),
         ("state not json", _raw_state(good, "[1, 2,"), 400, "not valid JSON"),
         ("state of strings", form(1, state=["a"] * 6), 422, "array of numbers"),
+        ("state nested", form(1, state=[[0, 0, 0], [0, 0, 0]]), 422, "flat JSON array of 6 numbers"),
         (
             "no state",
             {"files": good["files"], "data": {"intrinsics": good["data"]["intrinsics"]}},
@@ -231,6 +232,12 @@ def _bad_requests() -> list[tuple[str, dict, int, str]]:
         ("state beyond float32", _raw_state(good, "[1e300,0,0,0,0,0]"), 422, "beyond float32"),
         # finite inputs the graph overflows on: refused like bad input, nothing answered (docs/serving.md)
         ("actions not finite", form(1, state=[3e38] * 6), 422, "the policy produced NaN or infinite actions"),
+        (  # within float32 as sent, beyond it once the 48-row image is scaled to the model's 64 rows
+            "K overflows when scaled",
+            form(1, intr={c: [[50, 0, 40], [0, 3e38, 24], [0, 0, 1]] for c in CAMS}),
+            422,
+            "scaled to the model's 64x64 input",
+        ),
         (
             "K beyond float32",
             form(1, intr={c: [[1e300, 0, 40], [0, 50, 24], [0, 0, 1]] for c in CAMS}),

@@ -178,6 +178,27 @@ GOOD_HEADER = {
         (_raw(dict(GOOD_HEADER, stamp_ns=-5), b"abc"), "'stamp_ns' must be >= 0"),
         (_raw(dict(GOOD_HEADER, intrinsics={"f": [1, 2, 3]}), b"abc"), "9 numbers"),
         (_raw(GOOD_HEADER, b"abc", kind=2), "expected a frame message"),
+        # many images on one blob would each copy it: a 1 MB body could cost gigabytes before any check
+        (
+            _raw(
+                dict(
+                    GOOD_HEADER, images=[{"camera": f"c{i}", "encoding": "png", "blob": 0} for i in range(3)]
+                ),
+                b"abc",
+            ),
+            "3 images but carries 1 blobs",
+        ),
+        (
+            _raw(
+                dict(
+                    GOOD_HEADER,
+                    images=[{"camera": c, "encoding": "png", "blob": 0} for c in ("a", "b")],
+                    blobs=[{"offset": 0, "length": 3}, {"offset": 0, "length": 3}],
+                ),
+                b"abc",
+            ),
+            "blob 0, which an earlier image uses",
+        ),
     ],
 )
 def test_malformed_frames_are_refused_with_the_reason(buf: bytes, match: str) -> None:

@@ -559,6 +559,11 @@ def test_frame_cameras_are_checked_before_any_image_is_decoded(policy: OnnxPolic
     twice = [*ims, encode_image(rgb(9, 32, 32), "front", "png")]
     with pytest.raises(InputError, match=r"camera\(s\) \['front'\] appear more than once"):
         policy.infer_frame(FrameMessage("r", 1, 0, twice, np.zeros(6, np.float32), k))
+    # 20 000 made-up names, each twice: refused with a message a log line can hold
+    many = [EncodedImage(f"cam{i % 20_000}", "png", b"", 0, 0) for i in range(40_000)]
+    with pytest.raises(InputError, match=r"appear more than once") as e:
+        policy.infer_frame(FrameMessage("r", 1, 0, many, np.zeros(6, np.float32), k))
+    assert len(str(e.value)) < 400 and "19992 more" in str(e.value), str(e.value)[:500]
 
 
 def test_numbers_beyond_float32_are_refused_not_turned_into_infinities(policy: OnnxPolicy) -> None:
@@ -654,6 +659,10 @@ def test_settings_are_validated_with_the_variable_named(
     [
         ("NR3D_ROBOTS", " , ", "at least one robot id"),  # serving no robot at all is no service
         ("NR3D_ROBOTS", "arm1,arm/2", "robot id 'arm/2'"),
+        ("NR3D_ROBOTS", "arm1,arm2,arm1", r"\['arm1'\] listed more than once"),  # each query answered twice
+        # no client can send a token a header strips or mangles: every request would get 401
+        ("NR3D_API_TOKEN", "s3 cret", "visible ASCII characters, no spaces"),
+        ("NR3D_API_TOKEN", "p\u00e4sswort", "visible ASCII characters, no spaces"),
         ("NR3D_INSTANCE", "svc/1", "instance 'svc/1'"),  # would be the token nr3d/service/svc/1
         ("NR3D_MAX_FRAME_AGE_MS", "-1", "greater than or equal to 0"),  # not a silent "check off"
         ("NR3D_THREADS", "-1", "greater than or equal to 0"),

@@ -398,3 +398,53 @@ def test_the_request_path_enforces_the_body_limit_and_counts_each_outcome(models
     finally:
         node.close()
         pol.close()
+
+
+def test_a_backlog_past_its_bound_is_refused_unavailable_and_work_resumes_after(
+    models: dict[str, Path],
+) -> None:
+    """The worker pool's own queue has no bound, and each queued query holds its message: with every slot
+    taken (4 per NR3D_ZENOH_WORKERS thread), a query gets 'unavailable' at once, uncopied and unqueued; once
+    the backlog drains, the same query is answered."""
+    from nr3d_serve import zenoh_node
+    from nr3d_serve.metrics import Metrics
+    from nr3d_serve.process import free_port
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.settings import load_settings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = load_settings(
+        model=str(models["act"]),
+        zenoh_workers=1,
+        zenoh_listen=[endpoint],
+        zenoh_mode="peer",
+        max_frame_age_ms=0,
+    )
+    pol = OnnxPolicy(models["act"], threads=1)
+    node = zenoh_node.ZenohNode(pol, settings, Metrics())
+    node.start()
+    client = open_session(build_zenoh_config("peer", connect=endpoint))
+    try:
+        deadline = time.monotonic() + 10
+        while (
+            not list(client.liveliness().get("nr3d/service/*", timeout=1.0)) and time.monotonic() < deadline
+        ):
+            time.sleep(0.1)
+
+        def ask() -> bytes:
+            replies = list(client.get("nr3d/r1/act", payload=frame(1, 7), timeout=10.0))
+            assert len(replies) == 1 and replies[0].ok is not None
+            return replies[0].ok.payload.to_bytes()
+
+        assert decode_actions(ask())[0].seq == 7
+        held = [node._take_slot() for _ in range(4)]  # the backlog a burst of slow queries would leave
+        assert held == [True] * 4 and not node._take_slot()
+        e = decode_error(ask())
+        assert e.code == "unavailable" and "busy" in e.message, e
+        for _ in held:
+            node._free_slot()
+        assert decode_actions(ask())[0].seq == 7
+    finally:
+        client.close()
+        node.close()
+        pol.close()

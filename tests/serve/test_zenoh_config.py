@@ -10,7 +10,13 @@ import pytest
 from nr3d_serve.errors import ConfigError, TransportError
 from nr3d_serve.process import free_port
 from nr3d_serve.settings import Settings
-from nr3d_serve.zenoh_config import build_zenoh_config, config_from_settings, open_session, set_key
+from nr3d_serve.zenoh_config import (
+    RX_SLACK_BYTES,
+    build_zenoh_config,
+    config_from_settings,
+    open_session,
+    set_key,
+)
 
 
 def test_endpoints_mode_and_scouting() -> None:
@@ -79,3 +85,14 @@ def test_a_broken_config_file_is_named(tmp_path: Path) -> None:
     f.write_text("{ mode: ")
     with pytest.raises(ConfigError, match=r"broken\.json5"):
         build_zenoh_config(config_file=f)
+
+
+def test_the_service_session_drops_messages_over_its_body_limit_before_buffering_them(tmp_path: Path) -> None:
+    """Zenoh reassembles a message whole before the service sees it (1 GiB by default): the service's session
+    caps it near NR3D_MAX_BODY_BYTES, and a config file's own lower cap stays."""
+    c = config_from_settings(Settings(max_body_bytes=1_000_000))
+    assert json.loads(c.get_json("transport/link/rx/max_message_size")) == 1_000_000 + RX_SLACK_BYTES
+    f = tmp_path / "z.json5"
+    f.write_text("{transport: {link: {rx: {max_message_size: 500000}}}}")
+    c = config_from_settings(Settings(zenoh_config=f, max_body_bytes=1_000_000))
+    assert json.loads(c.get_json("transport/link/rx/max_message_size")) == 500_000
