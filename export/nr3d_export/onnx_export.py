@@ -521,9 +521,11 @@ def export_policy(
         int8_model = onnx.load_from_string(int8_bytes)
         if opts.verify:
             check_model(int8_model)
-        set_metadata(
-            int8_model, dataclasses.replace(fp32_spec, extra={**fp32_spec.extra, "quantized": "int8"})
-        )
+        # the parity checks compared the fp32 graph with torch, not this one: kept under a name that says so,
+        # the int8 model's own error against fp32 is extra["int8"]
+        int8_extra = {k: v for k, v in fp32_spec.extra.items() if k != "parity"}
+        int8_extra.update(quantized="int8", fp32_parity=fp32_spec.extra.get("parity"))
+        set_metadata(int8_model, dataclasses.replace(fp32_spec, extra=int8_extra))
         result.int8_path = int8_path_for(out_path)
         files.append((result.int8_path, int8_model.SerializeToString()))
     triton_entry: tuple[Path, dict[str, bytes]] | None = None

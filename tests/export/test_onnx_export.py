@@ -297,6 +297,8 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
     assert all(p["ok"] for p in extra["parity"])
     s8 = ort.InferenceSession(str(int8))
     spec8 = PolicySpec.from_json(s8.get_modelmeta().custom_metadata_map["nr3d.spec"])
+    # the fp32 graph's parity checks are not the int8 model's: never shown as its own "ok"
+    assert "parity" not in spec8.extra and spec8.extra["fp32_parity"] == extra["parity"]
     fig = spec8.extra["int8"]
     assert fig["speedup_vs_fp32"] > 0 and fig["action_error_max"] == extra["int8"]["action_error_max"]
     ops = {n.op_type for n in onnx.load(str(int8)).graph.node}
