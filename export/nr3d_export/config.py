@@ -61,6 +61,18 @@ def _check_float(
         _fail(section, name, value, f"a finite number in {lb}{lo}, {hi}{rb}")
 
 
+def _check_path(section: str, name: str, value: Any, what: str) -> None:
+    """None or a non-empty path string (an empty one would silently mean "no weights")."""
+    if value is not None and not (isinstance(value, str) and value):
+        hint = (
+            "; if it came from --set, a comma there splits a value into a list: quote the path as a JSON"
+            f" string, --set '{name}=\"/a,b.pt\"'"
+            if isinstance(value, tuple) and all(isinstance(v, str) for v in value)
+            else ""
+        )
+        _fail(section, name, value, f"null or a non-empty path string ({what}){hint}")
+
+
 def _check_names(section: str, name: str, value: Any, allow_empty: bool) -> None:
     if not isinstance(value, tuple) or not all(isinstance(s, str) and s for s in value):
         _fail(section, name, value, "a tuple of non-empty strings")
@@ -187,6 +199,7 @@ class PolicyConfig:
                 )
             if self.vit_dim % self.vit_heads:
                 _fail(s, "vit_dim", self.vit_dim, f"a multiple of vit_heads={self.vit_heads}")
+        _check_path(s, "pretrained", self.pretrained, "a local state dict for the ResNet backbone")
         if self.pretrained is not None and not self.backbone.startswith("resnet"):
             _fail(s, "pretrained", self.pretrained, f"None for backbone {self.backbone!r} (ResNets only)")
         _check_choice(s, "fusion", self.fusion, FUSIONS)
@@ -222,6 +235,7 @@ class PolicyConfig:
                 self.depth_model_path,
                 "a local directory with Depth Anything V2 weights",
             )
+        _check_path(s, "depth_model_path", self.depth_model_path, "a local Depth Anything V2 directory")
         if (
             not isinstance(self.depth_channels, tuple)
             or not self.depth_channels
@@ -440,18 +454,31 @@ def config_from_dict(d: dict[str, Any]) -> Nr3dConfig:
     unknown = sorted(set(d) - {"name", "policy", "train", "base"})
     if unknown:
         raise ConfigError(f"unknown config sections {unknown}; expected 'policy', 'train', 'name', 'base'")
+    if "base" in d and not isinstance(d["base"], str):
+        raise ConfigError(
+            f"config 'base' is {d['base']!r}; expected the name of a preset, one of {sorted(PRESETS)}"
+        )
     base = _preset(d["base"]) if "base" in d else Nr3dConfig()
+    for section in ("policy", "train"):
+        if section in d and not isinstance(d[section], dict):
+            raise ConfigError(
+                f"config section {section!r} is {d[section]!r}; expected an object of {section} settings,"
+                f' e.g. {{"{section}": {{...}}}} (or leave it out for the defaults)'
+            )
+    name = d.get("name", base.name if "base" in d else "custom")
+    if not isinstance(name, str):
+        raise ConfigError(f"config 'name' is {name!r}; expected a string")
     pol = {**dataclasses.asdict(base.policy), **d.get("policy", {})}
     tr = {**dataclasses.asdict(base.train), **d.get("train", {})}
     return Nr3dConfig(
         policy=_coerce(PolicyConfig, "policy", pol),
         train=_coerce(TrainConfig, "train", tr),
-        name=str(d.get("name", base.name if "base" in d else "custom")),
+        name=name,
     )
 
 
 def _preset(name: str) -> Nr3dConfig:
-    if name not in PRESETS:
+    if not isinstance(name, str) or name not in PRESETS:
         raise ConfigError(
             f"unknown config {name!r}; named configs: {sorted(PRESETS)} (or a path to a .json file)"
         )

@@ -449,6 +449,13 @@ def train(
             "train.freeze_depth_net keeps the depth net's weights fixed, but policy.fusion = 'none' (the 2D-only"
             " baseline) builds no depth net; drop freeze_depth_net or choose a fusion with a 3D branch"
         )
+    if loaded is None:  # a new run loads these after decoding the dataset: a missing one is said at once
+        for key, path in (("pretrained", pcfg.pretrained), ("depth_model_path", pcfg.depth_model_path)):
+            if path is not None and not Path(path).exists():
+                raise ConfigError(
+                    f"policy.{key} {path!r} does not exist; expected a local file or directory (weights are"
+                    " never downloaded)"
+                )
     if loaded is not None and tcfg.freeze_depth_net != loaded.config.train.freeze_depth_net:
         raise ConfigError(
             f"resuming: train.freeze_depth_net was {loaded.config.train.freeze_depth_net} for this run and is"
@@ -736,8 +743,13 @@ def train(
 # CLI
 
 
+# fields that hold one file-system path: their value is taken whole, a comma in it included
+PATH_FIELDS = ("pretrained", "depth_model_path")
+
+
 def _parse_set(items: Sequence[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs; VALUE is JSON when it parses (numbers, lists, null), else a string; a,b -> list."""
+    """``KEY=VALUE`` pairs; VALUE is JSON when it parses (numbers, lists, null), else a string; a,b -> list
+    (not for the path fields, ``PATH_FIELDS``)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -747,7 +759,7 @@ def _parse_set(items: Sequence[str]) -> dict[str, Any]:
             val = json.loads(raw)
         except json.JSONDecodeError:
             val = raw
-            if "," in raw:
+            if "," in raw and key.rsplit(".", 1)[-1] not in PATH_FIELDS:
                 parts = [p.strip() for p in raw.split(",")]
                 try:
                     val = [json.loads(p) for p in parts]

@@ -318,6 +318,7 @@ def test_episodes_on_the_same_video_frames_are_refused_not_left_undecoded(tmp_pa
             r"'observation.state' has shape '6'",
         ),
         (lambda i: i["features"].update({"observation.images.front": "video"}), r"are not mappings"),
+        (lambda i: i.update(fps=True), r"'fps' is True; expected a number > 0"),  # not 1 Hz
     ],
 )
 def test_malformed_info_json_is_a_dataset_error(tmp_path, edit, needle):
@@ -326,6 +327,59 @@ def test_malformed_info_json_is_a_dataset_error(tmp_path, edit, needle):
     edit(info)
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match=needle):
+        LeRobotDataset(root)
+
+
+def test_info_json_that_is_not_an_object_is_a_dataset_error(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=1, frames=4, image_size=(32, 32))
+    (root / "meta/info.json").write_text("[]")
+    with pytest.raises(DatasetError, match=r"info\.json' holds a JSON list; expected an object"):
+        LeRobotDataset(root)
+
+
+@pytest.mark.parametrize(
+    ("path", "needle"),
+    [
+        ("data/chunk-000/file-000.parquet", "data file"),
+        ("meta/episodes/chunk-000/file-000.parquet", "episode metadata file"),
+        ("meta/tasks.parquet", "task file"),
+    ],
+)
+def test_a_truncated_parquet_file_is_a_dataset_error_naming_it(tmp_path, path, needle):
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, frames=4, image_size=(32, 32))
+    f = root / path
+    f.write_bytes(f.read_bytes()[:100])  # an interrupted copy
+    with pytest.raises(DatasetError, match=rf"{needle} '.*{path}' is not a readable parquet file"):
+        LeRobotDataset(root)
+
+
+def _append_episode_row(root, **values) -> None:
+    p = root / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(p).to_pylist()
+    rows.append({**rows[-1], **values})
+    pq.write_table(pa.Table.from_pylist(rows), p)
+
+
+def test_episode_rows_without_frames_or_describing_one_episode_twice_are_refused_on_open(tmp_path):
+    """A zero-length episode opened and then failed after training (validation divided by zero, compute_stats
+    raised on an empty array); two rows for one episode opened as episodes [0, 0, 2]."""
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=4, image_size=(32, 32))
+    _append_episode_row(root, episode_index=3, length=0, dataset_from_index=12, dataset_to_index=12)
+    with pytest.raises(
+        DatasetError, match=r"episode 3: .*gives it length 0 \(rows \[12, 12\)\); expected at least"
+    ):
+        LeRobotDataset(root)
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=3, frames=4, image_size=(32, 32), overwrite=True)
+    ep0 = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()[0]
+    _edit_episode_meta(root, 1, **ep0)  # rows [0, 4) twice, episode 1's rows [4, 8) left to none
+    with pytest.raises(
+        DatasetError, match=r"describes episode 0 twice \(rows \[0, 4\) and \[0, 4\)\); expected one row per"
+    ):
+        LeRobotDataset(root)
+    _edit_episode_meta(root, 1, episode_index=1, length=None)
+    with pytest.raises(
+        DatasetError, match=r"file-000\.parquet', row 1: 'length' is None; expected an integer"
+    ):
         LeRobotDataset(root)
 
 
@@ -381,6 +435,54 @@ def test_data_files_that_disagree_with_their_metadata_are_refused_on_open(tmp_pa
             lambda i: i["features"]["action"].update(info={"nr3d.action_kinds": ["continuous"] * 5}),
             lambda ds: ds.action_kinds,
             "has not one kind per action",
+        ),
+        # the writer, the exporter and nr3d-viz refuse these focal lengths: so does the reader
+        (
+            lambda i: i["features"]["observation.images.side"]["info"].update(
+                {"nr3d.intrinsics": [[0, 0, 16], [0, 0, 16], [0, 0, 1]]}
+            ),
+            lambda ds: ds.intrinsics,
+            r"'observation.images.side' \(camera 'side'\): nr3d.intrinsics has focal lengths fx = 0, fy = 0;"
+            " expected positive",
+        ),
+        (
+            lambda i: i["features"]["observation.images.front"]["info"].update(
+                {"nr3d.intrinsics": [[30.0, 0, 16], [0, -30.0, 16], [0, 0, 1]]}
+            ),
+            lambda ds: ds.intrinsics,
+            r"fy = -30.0; expected positive focal lengths",
+        ),
+        (
+            lambda i: i["features"]["observation.images.front"]["info"].update({"nr3d.intrinsics": "fx=30"}),
+            lambda ds: ds.intrinsics,
+            r"must be a finite 3x3 matrix .* got 'fx=30'",
+        ),
+        (
+            lambda i: i["features"]["observation.images.front"]["info"].update(
+                {"nr3d.intrinsics": [[1, 2], [3]]}
+            ),
+            lambda ds: ds.intrinsics,
+            r"must be a finite 3x3 matrix .* got \[\[1, 2\], \[3\]\]",
+        ),
+        (
+            lambda i: i["features"]["observation.images.front"].update(info=["x"]),
+            lambda ds: ds.intrinsics,
+            r"features\['observation.images.front'\]\['info'\] is \['x'\]; expected a mapping",
+        ),
+        (
+            lambda i: i["features"]["action"].update(info=["x"]),
+            lambda ds: ds.action_kinds,
+            r"features\['action'\]\['info'\] is \['x'\]; expected a mapping",
+        ),
+        (
+            lambda i: i["features"]["action"].update(info={"nr3d.action_kinds": 6}),
+            lambda ds: ds.action_kinds,
+            r"nr3d.action_kinds 6 has not one kind per action; expected a list of 6",
+        ),
+        (
+            lambda i: i.update(nr3d={"depth": ["front"]}),
+            lambda ds: ds.depth_cameras,
+            r"nr3d.depth is \['front'\]; expected a mapping",
         ),
     ],
 )

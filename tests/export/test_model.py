@@ -646,6 +646,7 @@ def test_config_names_and_dataset_without_intrinsics(tmp_path) -> None:
     for d, needle in (
         ({"polcy": {"fusion": "concat"}}, r"unknown config sections \['polcy'\]"),
         ({"policy": {"fusionn": "concat"}}, r"unknown policy settings \['fusionn'\]"),
+        ({"name": {"a": 1}}, r"config 'name' is \{'a': 1\}; expected a string"),  # was named "{'a': 1}"
     ):
         with pytest.raises(ConfigError, match=needle):
             config_from_dict(d)

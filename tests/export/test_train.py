@@ -19,6 +19,7 @@ from nr3d_export.data.synthetic import write_synthetic_dataset
 from nr3d_export.data.torch_dataset import BCDataset, DepthPairs
 from nr3d_export.model.policy import build_policy
 from nr3d_export.train import (
+    _parse_set,
     best_path_for,
     evaluate,
     lr_factor,
@@ -767,3 +768,43 @@ def test_set_with_a_number_for_a_list_field_exits_2(dataset, tmp_path, capsys):
         ]
     )
     assert code == 2 and "policy.vit_heads = 0 is invalid" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("config", "needle"),
+    [
+        ({"policy": None}, "config section 'policy' is None; expected an object of policy settings"),
+        ({"policy": [1]}, "config section 'policy' is [1]; expected an object"),
+        ({"train": "fast"}, "config section 'train' is 'fast'; expected an object"),
+        ({"base": ["tiny"]}, "config 'base' is ['tiny']; expected the name of a preset"),
+        # these passed validation and failed with Path(5) only after the dataset was decoded
+        ({"policy": {"backbone": "resnet18", "pretrained": 5}}, "policy.pretrained = 5 is invalid"),
+        ({"policy": {"depth_model_path": 7}}, "policy.depth_model_path = 7 is invalid"),
+        # an empty path trained silently without the pretrained weights
+        ({"policy": {"backbone": "resnet18", "pretrained": ""}}, "policy.pretrained = '' is invalid"),
+    ],
+)
+def test_a_config_file_with_wrong_types_exits_2_naming_the_field(dataset, tmp_path, capsys, config, needle):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(config))
+    code = main([str(dataset), "--config", str(path), "--out", str(tmp_path / "x.pt"), "--quiet", *SET_ARGS])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err, err
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_set_path_with_a_comma_stays_one_path_and_a_missing_one_is_said_before_decoding(
+    dataset, tmp_path, capsys
+):
+    """``--set`` splits a,b into a list for list fields, never a path: /w/a,b.pt is one file, and as it does not
+    exist the run stops before the dataset is decoded, naming it."""
+    out = str(tmp_path / "x.pt")
+    code = main(
+        [str(dataset), "--out", out, "--quiet", "--set", "backbone=resnet18", "--set", "pretrained=/w/a,b.pt"]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "policy.pretrained '/w/a,b.pt' does not exist" in err and "decoding" not in err, err
+    assert _parse_set(["cameras=front,top", "depth_model_path=/m/da,v2"]) == {
+        "cameras": ["front", "top"],
+        "depth_model_path": "/m/da,v2",
+    }

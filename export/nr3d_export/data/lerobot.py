@@ -36,6 +36,7 @@ import pyarrow.parquet as pq
 
 from nr3d_export.fileio import atomic_write_bytes, make_temp_dir
 from nr3d_serve.errors import ConfigError, DatasetError
+from nr3d_serve.spec import ACTION_KINDS
 
 CODEBASE_VERSION = "v3.0"
 IMAGE_PREFIX = "observation.images."
@@ -699,6 +700,32 @@ class LeRobotWriter:
         pq.write_table(pa.Table.from_pylist(self._episodes), ep_path)
 
 
+def _read_parquet(path: Path, what: str, columns: Sequence[str] | None = None) -> pa.Table:
+    """``pq.read_table`` whose failures on a truncated or corrupt file are a DatasetError naming ``what`` file.
+
+    ``columns``: only those of them that the file has (a missing one is reported by the caller)."""
+    try:
+        if columns is not None:
+            names = pq.read_schema(path).names
+            columns = [c for c in columns if c in names]
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(
+            f"{what} {str(path)!r} is not a readable parquet file ({e}); expected an intact parquet file"
+            " (truncated by an interrupted copy?)"
+        ) from e
+
+
+def _episode_int(r: Mapping[str, Any], key: str, where: str) -> int:
+    """Integer column ``key`` of episode row ``r``; DatasetError naming ``where`` when it is null or not whole."""
+    v = r.get(key)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+        raise DatasetError(f"{where}: {key!r} is {v!r}; expected an integer >= 0")
+    return v
+
+
 @dataclass(frozen=True)
 class EpisodeInfo:
     """One episode: global frame rows ``[from_index, to_index)`` and the tasks it performs."""
@@ -725,10 +752,17 @@ class LeRobotDataset:
         info_path = self.root / "meta/info.json"
         if not info_path.is_file():
             raise DatasetError(f"{str(info_path)!r} is missing; expected a LeRobotDataset v3.0 directory")
+        self._info_path = info_path
         try:
-            self.info: dict[str, Any] = json.loads(info_path.read_text())
+            info = json.loads(info_path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatasetError(f"{str(info_path)!r} is not valid JSON: {e}") from e
+        if not isinstance(info, dict):
+            raise DatasetError(
+                f"{str(info_path)!r} holds a JSON {type(info).__name__}; expected an object with"
+                " codebase_version, fps, features, ..."
+            )
+        self.info: dict[str, Any] = info
         version = self.info.get("codebase_version")
         if version != CODEBASE_VERSION:
             raise DatasetError(
@@ -739,6 +773,8 @@ class LeRobotDataset:
         if not isinstance(feats, dict):
             raise DatasetError(f"{str(info_path)!r} has no 'features' mapping")
         self.features: dict[str, Any] = feats
+        if isinstance(self.info.get("fps"), bool):  # float(True) would read as 1 Hz
+            raise DatasetError(f"{str(info_path)!r}: 'fps' is {self.info['fps']!r}; expected a number > 0")
         try:
             self.fps = float(self.info["fps"])
         except (KeyError, TypeError, ValueError) as e:
@@ -802,28 +838,85 @@ class LeRobotDataset:
         """Per-camera 3x3 float32 pixel intrinsics at the stored size, or None unless every camera has them."""
         out = {}
         for c, k in zip(self.cameras, self.camera_keys, strict=True):
-            m = (self.features[k].get("info") or {}).get(INTRINSICS_KEY)
+            m = self._feature_info(k).get(INTRINSICS_KEY)
             if m is None:
                 return None
-            arr = np.asarray(m, dtype=np.float32)
-            if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
-                raise DatasetError(f"feature {k!r}: {INTRINSICS_KEY} must be a finite 3x3 matrix, got {m!r}")
+            square = (
+                isinstance(m, (list, tuple))
+                and len(m) == 3
+                and all(isinstance(row, (list, tuple)) and len(row) == 3 for row in m)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for row in m for v in row)
+            )
+            arr = np.asarray(m, dtype=np.float32) if square else None
+            if arr is None or not np.all(np.isfinite(arr)):
+                raise DatasetError(
+                    f"{str(self._info_path)!r}: feature {k!r}: {INTRINSICS_KEY} must be a finite 3x3 matrix"
+                    f" [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] of numbers, got {m!r}"
+                )
+            if not (arr[0, 0] > 0 and arr[1, 1] > 0):
+                # a zero or negative focal length puts every pseudo-3D point at infinity or behind the camera
+                raise DatasetError(
+                    f"{str(self._info_path)!r}: feature {k!r} (camera {c!r}): {INTRINSICS_KEY} has focal lengths"
+                    f" fx = {m[0][0]!r}, fy = {m[1][1]!r}; expected positive focal lengths (pixels)"
+                )
             out[c] = arr
         return out
 
     @property
     def action_kinds(self) -> tuple[str, ...] | None:
         """Kinds of the action dimensions when the writer recorded them (nr3d extension), else None."""
-        kinds = (self.features[ACTION_KEY].get("info") or {}).get(ACTION_KINDS_KEY)
+        kinds = self._feature_info(ACTION_KEY).get(ACTION_KINDS_KEY)
         if kinds is None:
             return None
-        if len(kinds) != len(self.action_names):
-            raise DatasetError(f"features['action'] {ACTION_KINDS_KEY} {kinds} has not one kind per action")
-        return tuple(str(k) for k in kinds)
+        if not isinstance(kinds, (list, tuple)) or len(kinds) != len(self.action_names):
+            raise DatasetError(
+                f"{str(self._info_path)!r}: features['action'] {ACTION_KINDS_KEY} {kinds!r} has not one kind per"
+                f" action; expected a list of {len(self.action_names)} of {list(ACTION_KINDS)}"
+            )
+        bad = [k for k in kinds if k not in ACTION_KINDS]
+        if bad:
+            raise DatasetError(
+                f"{str(self._info_path)!r}: features['action'] {ACTION_KINDS_KEY} {list(kinds)!r} holds {bad!r};"
+                f" expected each kind one of {list(ACTION_KINDS)}"
+            )
+        return tuple(kinds)
 
     @property
     def depth_cameras(self) -> tuple[str, ...]:
-        return tuple((self.info.get("nr3d") or {}).get("depth", {}).get("cameras", ()))
+        """Cameras with recorded depth (nr3d extension: ``info["nr3d"]["depth"]["cameras"]``), else ()."""
+        where = f"{str(self._info_path)!r}: nr3d"
+        ext = self.info.get("nr3d")
+        if ext is None:
+            return ()
+        if not isinstance(ext, Mapping):
+            raise DatasetError(
+                f"{where} is {ext!r}; expected a mapping such as {{'depth': {{'cameras': [...]}}}}"
+            )
+        depth = ext.get("depth")
+        if depth is None:
+            return ()
+        if not isinstance(depth, Mapping):
+            raise DatasetError(f"{where}.depth is {depth!r}; expected a mapping such as {{'cameras': [...]}}")
+        cams = depth.get("cameras", ())
+        if not (
+            isinstance(cams, (list, tuple)) and all(isinstance(c, str) and c in self.cameras for c in cams)
+        ):
+            raise DatasetError(
+                f"{where}.depth.cameras is {cams!r}; expected a list of the dataset's cameras {list(self.cameras)}"
+            )
+        return tuple(cams)
+
+    def _feature_info(self, key: str) -> Mapping[str, Any]:
+        """``features[key]["info"]`` (empty when absent); DatasetError when it is not a mapping."""
+        info = self.features[key].get("info")
+        if info is None:
+            return {}
+        if not isinstance(info, Mapping):
+            raise DatasetError(
+                f"{str(self._info_path)!r}: features[{key!r}]['info'] is {info!r}; expected a mapping"
+                f" (e.g. {{{INTRINSICS_KEY!r}: ...}})"
+            )
+        return info
 
     def stats_json(self) -> dict[str, Any]:
         """meta/stats.json as written (empty dict when absent)."""
@@ -944,9 +1037,7 @@ class LeRobotDataset:
             )
         need = [ACTION_KEY, *INDEX_COLUMNS] + ([STATE_KEY] if s_dim else [])
         # only the low-dimensional columns: PNG frames (dtype "image") stay on disk until decoded, see _decode
-        tables = [
-            pq.read_table(f, columns=[k for k in need if k in pq.read_schema(f).names]) for f in data_files
-        ]
+        tables = [_read_parquet(f, "data file", need) for f in data_files]
         for f, t in zip(data_files, tables, strict=True):
             missing = [k for k in need if k not in t.column_names]
             if missing:
@@ -976,14 +1067,28 @@ class LeRobotDataset:
         self.tasks = self._load_tasks()
         self._episode_rows = self._load_episodes()
         self.episodes = []
+        seen: dict[int, EpisodeInfo] = {}
         for r in self._episode_rows:
             ep = EpisodeInfo(
-                index=int(r["episode_index"]),
-                length=int(r["length"]),
-                from_index=int(r["dataset_from_index"]),
-                to_index=int(r["dataset_to_index"]),
+                index=r["episode_index"],
+                length=r["length"],
+                from_index=r["dataset_from_index"],
+                to_index=r["dataset_to_index"],
                 tasks=tuple(r.get("tasks") or ()),
             )
+            if ep.index in seen:
+                other = seen[ep.index]
+                raise DatasetError(
+                    f"{str(self.root / 'meta/episodes')!r} describes episode {ep.index} twice (rows [{other.from_index},"
+                    f" {other.to_index}) and [{ep.from_index}, {ep.to_index})); expected one row per episode"
+                )
+            seen[ep.index] = ep
+            if ep.length == 0:
+                # an episode without frames has no sample to train or validate on (validation would divide by 0)
+                raise DatasetError(
+                    f"episode {ep.index}: {str(self.root / 'meta/episodes')!r} gives it length {ep.length} (rows [{ep.from_index},"
+                    f" {ep.to_index})); expected at least one frame per episode (drop the episode's row)"
+                )
             rows = self.episode_index[ep.from_index : ep.to_index]
             if (
                 ep.to_index - ep.from_index != ep.length
@@ -1003,12 +1108,15 @@ class LeRobotDataset:
             raise DatasetError(
                 f"episodes cover {sum(e.length for e in self.episodes)} frames; data files hold {self.num_frames}"
             )
+        # So the episodes' row ranges are disjoint and cover [0, N): each lies in [0, N) (indices >= 0, and a range
+        # past the end would be short), its rows all name its episode, the episode indices are distinct, and the
+        # lengths add up to N. Episodes need not be in row order.
 
     def _load_tasks(self) -> list[str]:
         p = self.root / "meta/tasks.parquet"
         if not p.is_file():
             raise DatasetError(f"{str(p)!r} is missing")
-        t = pq.read_table(p)
+        t = _read_parquet(p, "task file")
         # Written here: columns task_index, task. Written by LeRobot via pandas: the task string is the index.
         name_col = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
         if name_col is None or "task_index" not in t.column_names:
@@ -1024,13 +1132,16 @@ class LeRobotDataset:
             raise DatasetError(
                 f"no episode metadata under {str(self.root / 'meta/episodes')!r}; expected {EPISODES_PATH!r}"
             )
-        rows = [r for f in files for r in pq.read_table(f).to_pylist()]
         need = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
-        for r in rows[:1]:
-            missing = [k for k in need if k not in r]
-            if missing:
-                raise DatasetError(f"episode metadata lacks columns {missing}")
-        return sorted(rows, key=lambda r: int(r["episode_index"]))
+        rows = []
+        for f in files:
+            for j, r in enumerate(_read_parquet(f, "episode metadata file").to_pylist()):
+                missing = [k for k in need if k not in r]
+                if missing:
+                    raise DatasetError(f"episode metadata {str(f)!r} lacks columns {missing}")
+                where = f"episode metadata {str(f)!r}, row {j}"
+                rows.append({**r, **{k: _episode_int(r, k, where) for k in need}})
+        return sorted(rows, key=lambda r: r["episode_index"])
 
     def _decode(
         self, camera: str, size: tuple[int, int] | None, rows: Sequence[int] | None = None
