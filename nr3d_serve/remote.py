@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import http.client
 import json
+import math
 import threading
 import urllib.parse
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from nr3d_serve.errors import InputError, ProtocolError, TransportError
+from nr3d_serve.errors import ConfigError, InputError, ProtocolError, TransportError
 from nr3d_serve.protocol import (
     FrameMessage,
     decode_actions,
@@ -45,6 +46,14 @@ def observation_to_frame(
     )
     stamp = obs.stamp_ns if obs.stamp_ns else now_ns()
     return FrameMessage(robot_id, int(obs.seq), int(stamp), images, np.asarray(obs.state, np.float32), intr)
+
+
+def _timeout(v: Any) -> float:
+    """A reply timeout in seconds: finite and > 0 (0, negative, NaN or inf would never wait or never end)."""
+    t = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+    if not (math.isfinite(t) and t > 0):
+        raise ConfigError(f"timeout={v!r} is invalid: expected a finite number of seconds > 0")
+    return t
 
 
 def decode_reply(payload: bytes, where: str) -> ActionChunk:
@@ -93,7 +102,7 @@ class ZenohPolicy:
             )
         if not robot_id or "/" in robot_id or "*" in robot_id:
             raise InputError(f"robot_id {robot_id!r} must be one non-empty key segment (no '/' or '*')")
-        self.robot_id, self.timeout = robot_id, float(timeout)
+        self.robot_id, self.timeout = robot_id, _timeout(timeout)
         self.image_encoding, self.jpeg_quality = image_encoding, jpeg_quality
         self.key = f"nr3d/{robot_id}/act"
         self._spec = spec
@@ -168,7 +177,7 @@ class HttpPolicy:
             raise InputError(f"url {url!r} must look like http://host:port")
         self._scheme, self._host, self._port = u.scheme, u.hostname, u.port
         self._base = u.path.rstrip("/")
-        self.url, self.token, self.timeout = url, token, float(timeout)
+        self.url, self.token, self.timeout = url, token, _timeout(timeout)
         self.image_encoding, self.jpeg_quality, self.robot_id = image_encoding, jpeg_quality, robot_id
         self._local = threading.local()
         self._conns: set[http.client.HTTPConnection] = set()  # every thread's, for close()
@@ -181,7 +190,13 @@ class HttpPolicy:
             status, body = self._request("GET", "/v1/policy", None, {})
             if status != 200:
                 raise TransportError(f"GET {self.url}/v1/policy answered {status}: {body[:200]!r}")
-            self._spec = PolicySpec.from_dict(json.loads(body)["spec"])
+            try:
+                self._spec = PolicySpec.from_dict(json.loads(body)["spec"])
+            except (ValueError, KeyError, TypeError, AttributeError) as e:  # another server on that port
+                raise TransportError(
+                    f"GET {self.url}/v1/policy answered {body[:120]!r}, not an nr3d service's policy ({e!r});"
+                    " expected a JSON object with its 'spec' (is the url the service's?)"
+                ) from e
         return self._spec
 
     def infer(self, obs: Observation) -> ActionChunk:

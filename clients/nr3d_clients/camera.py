@@ -24,6 +24,7 @@ import signal
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -127,7 +128,7 @@ class CaptureSource(FrameSource):
             self._ask_size()
             fps = self._cap.get(cv2.CAP_PROP_FPS)
             self._period_s = 1.0 / fps if kind == "video" and 0 < fps < 1000 else 0.0
-            ok, bgr = self._cap.read()
+            ok, bgr, stamp = self._read_stamped()
             if not ok or bgr is None:
                 raise TransportError(f"camera {name!r}: {kind} {target!r} opened but delivered no frame")
             h, w = bgr.shape[:2]
@@ -140,7 +141,7 @@ class CaptureSource(FrameSource):
             self._cap.release()  # no grab thread yet: this thread owns the capture
             raise
         self._cond = threading.Condition()
-        self._frame: tuple[np.ndarray, int] | None = (first, time.time_ns())
+        self._frame: tuple[np.ndarray, int] | None = (first, stamp)
         self._served = -1
         self._count = 0
         self._ended: str | None = None
@@ -178,10 +179,20 @@ class CaptureSource(FrameSource):
                     self._ended = "closed" if self._closed else ended
                 self._cond.notify_all()
 
+    def _read_stamped(self) -> tuple[bool, np.ndarray | None, int]:
+        """One frame and its capture time: stamped between ``grab`` (the driver hands over the buffer) and
+        ``retrieve`` (the MJPEG / FFmpeg decode and conversion), so decoding does not make a frame look younger."""
+        if not self._cap.grab():
+            return False, None, 0
+        stamp = time.time_ns()
+        ok, bgr = self._cap.retrieve()
+        return ok, bgr, stamp
+
     def _grab_frames(self) -> str:
         next_t = time.monotonic() + self._period_s
+        last_digest, same_since, frozen = None, 0.0, False
         while not self._closed:
-            ok, bgr = self._cap.read()
+            ok, bgr, stamp = self._read_stamped()
             if self._closed:
                 break
             if not ok or bgr is None:
@@ -199,9 +210,34 @@ class CaptureSource(FrameSource):
             if self._period_s:  # play files at their own rate, like a camera would deliver them
                 time.sleep(max(0.0, next_t - time.monotonic()))
                 next_t = max(next_t + self._period_s, time.monotonic() - self._period_s)
+                stamp = time.time_ns()  # a file's frame is "captured" when it is played
+            elif self.kind != "video":
+                # A frozen camera (a hung USB driver, an encoder repeating its last picture) keeps delivering the
+                # same bytes; a live sensor never does, its noise alone changes them. Past timeout_s of identical
+                # frames they are not served as new: reads time out and the arm holds until the picture moves.
+                digest = zlib.crc32(np.ascontiguousarray(bgr))
+                now = time.monotonic()
+                if digest != last_digest:
+                    last_digest, same_since = digest, now
+                    if frozen:
+                        frozen = False
+                        log.warning(
+                            "camera %r: its picture changes again; frames are served again", self.name
+                        )
+                elif now - same_since > self.timeout_s:
+                    if not frozen:
+                        frozen = True
+                        log.warning(
+                            "camera %r (%s %r): the same picture for %.1f s (a frozen camera?); not serving it as new",
+                            self.name,
+                            self.kind,
+                            self.target,
+                            now - same_since,
+                        )
+                    continue
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             with self._cond:
-                self._frame = (rgb, time.time_ns())
+                self._frame = (rgb, stamp)
                 self._count += 1
                 self._cond.notify_all()
         return "closed"
@@ -306,7 +342,7 @@ class RenderSource(FrameSource):
             raise TransportError(f"camera {self.name!r} stopped delivering: {self.failed}")
         stamp = time.time_ns()  # the render shows the sim state at this instant
         rgb = self._render()
-        return np.ascontiguousarray(rgb, dtype=np.uint8), stamp
+        return np.ascontiguousarray(rgb), stamp  # its dtype kept: a cast would hide a float or 16-bit render
 
 
 def _open_device(target: str, name: str, **kw: Any) -> FrameSource:
@@ -380,6 +416,15 @@ class ObservationBuilder:
         stamps = []
         for cam, src in zip(self.spec.cameras, self.sources, strict=True):
             rgb, stamp = src.read()
+            if not (
+                isinstance(rgb, np.ndarray) and rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
+            ):
+                # a float [0, 1] frame would be cast to an all-black image, a uint16 one wrapped modulo 256
+                raise TransportError(
+                    f"camera {cam.name!r}: its source delivered"
+                    f" {type(rgb).__name__ if not isinstance(rgb, np.ndarray) else f'{rgb.dtype} {rgb.shape}'};"
+                    " expected a uint8 (H, W, 3) RGB image"
+                )
             k = src.intrinsics
             h, w = rgb.shape[:2]
             if self.resize and (h, w) != (cam.height, cam.width):
@@ -664,12 +709,14 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--threshold", type=float, default=0.5, help="ask for a chunk when remaining <= this x chunk"
     )
-    p.add_argument("--max-age", type=float, default=1.0, help="never execute actions from older frames (s)")
-    p.add_argument("--timeout", type=float, default=1.0, help="query and camera timeout (s)")
-    p.add_argument("--loop", action="store_true", help="loop video files")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument(
-        "--spec-timeout", type=float, default=10.0, help="wait this long for the service's policy spec (s)"
+        "--max-age", type=_seconds, default=1.0, help="never execute actions from older frames (s)"
+    )
+    p.add_argument("--timeout", type=_seconds, default=1.0, help="query and camera timeout (s)")
+    p.add_argument("--loop", action="store_true", help="loop video files")
+    p.add_argument("--duration", type=_seconds, default=None, help="stop after this many seconds")
+    p.add_argument(
+        "--spec-timeout", type=_seconds, default=10.0, help="wait this long for the service's policy spec (s)"
     )
     p.add_argument(
         "--rt-priority",
@@ -679,6 +726,17 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         " normal priority (Linux; needs CAP_SYS_NICE)",
     )
     return p.parse_args(argv)
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (NaN would never time out, a negative one at once)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number of seconds > 0")
+    return v
 
 
 def _load_intrinsics(path: str | None, cameras: Sequence[str]) -> dict[str, np.ndarray]:

@@ -341,6 +341,11 @@ class ChunkExecutor:
             self._normal_priority(sched)
         try:
             obs = self._get_observation()
+            if not obs.stamp_ns:  # its chunk could not be placed in time: every one would be dropped as stale
+                raise Nr3dError(
+                    "executor: the observation has no capture time (stamp_ns 0); expected get_observation() to"
+                    " stamp it with time.time_ns() when its images were taken"
+                )
             chunk = self.policy.infer(obs)
             if chunk.frame_stamp_ns and obs.stamp_ns and chunk.frame_stamp_ns != obs.stamp_ns:
                 raise Nr3dError(  # aligned to this frame's stamp, another frame's actions would pass as fresh

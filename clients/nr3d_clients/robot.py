@@ -181,6 +181,7 @@ class SimRobot(_BridgeRobot):
                     f"the policy's actions {list(spec.action_names)} are not the arm's joints"
                     f" {list(self.bridge_config.names)} (in order)"
                 )
+            _joint_order(spec.state_names, self.bridge_config.names, "state")  # as _setup_observer reads it
         except Exception:
             self._motor_bus.shutdown()
             self._bridge_bus.shutdown()

@@ -604,7 +604,14 @@ class _FakeDevice:
         time.sleep(0.01)
         if self.unplug_after is not None and self.reads > self.unplug_after:
             return False, None
-        return True, np.zeros((self.h, self.w, 3), np.uint8)
+        return True, np.full((self.h, self.w, 3), self.reads % 256, np.uint8)  # a live sensor: never the same
+
+    def grab(self) -> bool:  # what OpenCV's read() is: grab (hand over the buffer), then retrieve (decode)
+        self._last = self.read()
+        return self._last[0]
+
+    def retrieve(self):
+        return self._last
 
     def release(self) -> None:
         pass
@@ -695,3 +702,95 @@ def test_a_camera_whose_first_frame_opencv_cannot_convert_is_a_clear_error(monke
     monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _TwoChannelDevice())
     with pytest.raises(TransportError, match=r"camera 'front': device 0 failed on its first frame"):
         CaptureSource(0, "front", kind="device", fov_deg=60.0, timeout_s=0.3)
+
+
+class _FrozenDevice(_FakeDevice):
+    """Delivers the same bytes while ``frozen`` is set (a hung USB driver repeating its last buffer)."""
+
+    frozen = True
+
+    def read(self):
+        self.reads += 1
+        time.sleep(0.01)
+        value = 7 if type(self).frozen else self.reads % 256
+        return True, np.full((48, 64, 3), value, np.uint8)
+
+
+def test_a_frozen_camera_stops_serving_new_frames_and_resumes_when_its_picture_moves(monkeypatch):
+    """A camera that keeps handing over the same picture is not delivering fresh frames, however new their
+    stamps: past timeout_s of identical bytes, reads time out (the executor holds the arm); once the
+    picture changes, frames are served again."""
+    from nr3d_clients import camera
+
+    monkeypatch.setattr(_FrozenDevice, "frozen", True)
+    monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _FrozenDevice())
+    src = CaptureSource(0, "front", kind="device", fov_deg=60.0, timeout_s=0.3)
+    try:
+        t0, served = time.monotonic(), 0
+        with pytest.raises(TransportError, match=r"delivered no new frame within 0\.3 s"):
+            while time.monotonic() - t0 < 5.0:
+                src.read()
+                served += 1
+        assert served >= 1 and time.monotonic() - t0 < 2.0  # the frames of the first 0.3 s, then no more
+        _FrozenDevice.frozen = False
+        rgb, _ = src.read()
+        assert rgb.shape == (48, 64, 3)
+    finally:
+        src.close()
+
+
+class _SlowDecodeDevice(_FakeDevice):
+    def read(self):
+        self.reads += 1
+        return True, np.full((48, 64, 3), self.reads % 256, np.uint8)
+
+    def retrieve(self):
+        time.sleep(0.2)  # an MJPEG decode on a slow board
+        return self._last
+
+
+def test_a_frame_is_stamped_when_the_driver_hands_it_over_not_after_decoding(monkeypatch):
+    from nr3d_clients import camera
+
+    monkeypatch.setattr(camera, "_open_capture", lambda target, kind, timeout_s: _SlowDecodeDevice())
+    src = CaptureSource(0, "front", kind="device", fov_deg=60.0, timeout_s=1.0)
+    try:
+        for _ in range(3):
+            _, stamp = src.read()
+            assert (time.time_ns() - stamp) / 1e9 >= 0.19  # the decode's 0.2 s counts in its age
+    finally:
+        src.close()
+
+
+@pytest.mark.parametrize(
+    ("frame", "found"),
+    [
+        (np.full((24, 32, 3), 0.5, np.float32), "float32 (24, 32, 3)"),  # would be sent all black
+        (np.full((24, 32, 3), 1000, np.uint16), "uint16 (24, 32, 3)"),  # would wrap to 232
+        (np.zeros((24, 32), np.uint8), "uint8 (24, 32)"),  # grey, no channels
+        ([[0] * 3] * 2, "int64 (2, 3)"),
+    ],
+)
+def test_a_frame_that_is_not_uint8_rgb_is_refused_naming_the_camera(frame, found):
+    spec = PolicySpec(
+        cameras=(CameraSpec("front", 24, 32),),
+        state_names=("a",),
+        action_names=("a",),
+        action_kinds=("continuous",),
+        chunk_size=4,
+        fps=30.0,
+    )
+    src = RenderSource("front", lambda: frame, intrinsics_from_fov(24, 32, 50.0))
+    with pytest.raises(TransportError, match=r"camera 'front': its source delivered") as e:
+        ObservationBuilder(spec, [src], lambda: np.array([0.25]))()
+    assert found in str(e.value) and "expected a uint8 (H, W, 3) RGB image" in str(e.value)
+
+
+@pytest.mark.parametrize("flag", ["--timeout", "--spec-timeout", "--duration", "--max-age"])
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0"])
+def test_camera_cli_seconds_must_be_finite_and_positive(flag, value, capsys):
+    from nr3d_clients.camera import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--source", "0", "--fov", "60", flag, value])
+    assert e.value.code == 2 and "is not a finite number of seconds > 0" in capsys.readouterr().err

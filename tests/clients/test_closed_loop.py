@@ -25,6 +25,7 @@ from nr3d_clients.executor import ChunkExecutor, ExecutorConfig
 from nr3d_clients.robot import SimRobot, SimRobotConfig
 from nr3d_clients.sim.tasks import episode_seed
 
+from nr3d_serve.errors import ConfigError
 from nr3d_serve.process import ServiceProcess, free_port
 from nr3d_serve.remote import ZenohPolicy
 from nr3d_serve.zenoh_config import open_session
@@ -321,6 +322,12 @@ def test_a_refused_sim_robot_config_leaves_no_bus_thread_behind(session):
     before = {t.ident for t in threading.enumerate()}
     with pytest.raises(SafetyError, match="too short for control_hz=5"):
         SimRobot(spec, SimRobotConfig(task="touch_cube", bridge_overrides={"control_hz": 5}))
+    left = [t.name for t in threading.enumerate() if t.ident not in before and t.is_alive()]
+    assert not [n for n in left if "Notifier" in n], left
+    # nor does a policy whose state is not the arm's joints (checked before the motor bank starts too)
+    other_state = dataclasses.replace(spec, state_names=tuple(f"x{i}" for i in range(len(spec.state_names))))
+    with pytest.raises(ConfigError, match=r"state .* are not the arm's joints"):
+        SimRobot(other_state, SimRobotConfig(task="touch_cube"))
     left = [t.name for t in threading.enumerate() if t.ident not in before and t.is_alive()]
     assert not [n for n in left if "Notifier" in n], left
 

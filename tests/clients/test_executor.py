@@ -510,3 +510,19 @@ def test_a_wall_clock_step_re_anchors_the_ticker_and_chunks_keep_running():
     ex.stop()
     assert before > 0 and ex.stats.clock_steps == 1
     assert len(sent) - before >= 10, (before, len(sent))  # about 24 ticks were left after the jump
+
+
+def test_an_observation_without_a_capture_time_is_a_request_error_not_a_silent_stall():
+    """A chunk answering stamp 0 could not be placed in time (every one would be dropped as stale, the arm never
+    moving and nothing said): the request fails with the reason, and the arm holds."""
+    clock, sent = Clock(), []
+    ex = ChunkExecutor(
+        TaggedPolicy(make_spec()),
+        lambda: Observation(images={}, state=np.zeros(2)),  # stamp_ns left at 0
+        sent.append,
+        ExecutorConfig(),
+        clock_ns=clock,
+    )
+    tick(ex, clock, 5)
+    assert sent == [] and ex.stats.request_errors >= 1 and "no capture time" in ex.stats.last_error
+    assert ex.policy.calls == 0  # not even sent

@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -771,3 +772,43 @@ def test_multipart_jpegs_take_the_frames_decode_path(
     finally:
         local.close()
     np.testing.assert_allclose(np.array(r.json()["actions"]), want, rtol=1e-5, atol=1e-6)
+
+
+def test_a_client_pointed_at_another_server_says_so_and_bad_timeouts_are_refused() -> None:
+    """HttpPolicy against a port where something else answers 200 (a web page, other JSON): a TransportError
+    that says the url is not an nr3d service's, not a JSONDecodeError or KeyError; a timeout that could never
+    wait (0, negative, NaN, inf) is refused at construction."""
+    import http.server
+
+    from nr3d_serve.errors import ConfigError, TransportError
+    from nr3d_serve.remote import HttpPolicy
+
+    bodies = iter([b"<html>hello</html>", b"{}", b"[1]"])
+
+    class Other(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # the http.server API
+            body = next(bodies)
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *_: object) -> None:
+            pass
+
+    srv = http.server.HTTPServer(("127.0.0.1", 0), Other)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    try:
+        for _ in range(3):
+            pol = HttpPolicy(f"http://127.0.0.1:{srv.server_port}", timeout=2.0)
+            with pytest.raises(TransportError, match="not an nr3d service's policy"):
+                _ = pol.spec
+            pol.close()
+    finally:
+        srv.shutdown()
+    for bad in (0, -1, float("nan"), float("inf"), "5"):
+        with pytest.raises(
+            ConfigError, match=r"timeout=.* is invalid: expected a finite number of seconds > 0"
+        ):
+            HttpPolicy("http://127.0.0.1:1", timeout=bad)  # type: ignore[arg-type]
