@@ -14,6 +14,7 @@ import http.client
 import json
 import math
 import threading
+import time
 import urllib.parse
 from typing import TYPE_CHECKING, Any
 
@@ -46,6 +47,15 @@ def observation_to_frame(
     )
     stamp = obs.stamp_ns if obs.stamp_ns else now_ns()
     return FrameMessage(robot_id, int(obs.seq), int(stamp), images, np.asarray(obs.state, np.float32), intr)
+
+
+def _bound(conn: http.client.HTTPConnection, deadline: float) -> None:
+    """The socket's timeout set to what is left of the request's ``deadline`` (TimeoutError when none is)."""
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise TimeoutError("the reply did not arrive within the timeout")
+    if conn.sock is not None:
+        conn.sock.settimeout(left)
 
 
 def _timeout(v: Any) -> float:
@@ -228,12 +238,22 @@ class HttpPolicy:
     ) -> tuple[int, bytes]:
         if self.token:
             headers = dict(headers, Authorization=f"Bearer {self.token}")
+        deadline = (
+            time.monotonic() + self.timeout
+        )  # for the whole request: a reply trickled in must not outlast it
         for attempt in (0, 1):  # a kept-alive connection the server closed: retry once on a fresh one
             conn = self._conn()
             try:
                 conn.request(method, self._base + path, body=body, headers=headers)
+                _bound(conn, deadline)
                 resp = conn.getresponse()
-                return resp.status, resp.read()
+                data = bytearray()
+                while True:
+                    _bound(conn, deadline)
+                    chunk = resp.read1(1 << 16)
+                    if not chunk:
+                        return resp.status, bytes(data)
+                    data += chunk
             except (http.client.HTTPException, OSError) as e:
                 self._drop(conn)
                 if attempt == 1 or isinstance(e, TimeoutError):

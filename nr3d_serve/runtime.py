@@ -485,9 +485,14 @@ class OnnxPolicy:
 
         ``spec.extra['default_intrinsics']`` (camera -> 3x3 at the input size) wins; else the training config's
         field-of-view prior ``extra['config']['policy']['fov_deg']`` (the pinhole nr3d-train built when the
-        dataset had no intrinsics: f = H / (2 tan(fov/2)), centred principal point).
+        dataset had no intrinsics: f = H / (2 tan(fov/2)), centred principal point), unless the metadata says the
+        policy trained on the dataset's own intrinsics (``extra['intrinsics_source'] == 'dataset'``): none then.
         """
         raw = self.spec.extra.get("default_intrinsics")
+        if raw is None and self.spec.extra.get("intrinsics_source") == "dataset":
+            # trained on each camera's own calibration: a pinhole from the config's (unused) fov_deg is not what
+            # it saw, so its clients send K (docs/serving.md)
+            return None
         if raw is None:
             cfg = self.spec.extra.get("config")
             fov = cfg.get("policy", {}).get("fov_deg") if isinstance(cfg, dict) else None
@@ -550,9 +555,9 @@ class OnnxPolicy:
                     f"camera {cam.name!r}: {w0}x{h0} exceeds the limit of {self.max_image_pixels} pixels"
                 )
             if (h0, w0) != (cam.height, cam.width):
-                # INTER_AREA averages when shrinking (no aliasing); linear when enlarging
-                interp = cv2.INTER_AREA if h0 * w0 > cam.height * cam.width else cv2.INTER_LINEAR
-                im = cv2.resize(im, (cam.width, cam.height), interpolation=interp)
+                # INTER_AREA both ways, as nr3d-train resized the frames the policy learnt from (it averages
+                # when shrinking; enlarging, it is not bilinear, and a bilinear image would be another input)
+                im = cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
             ims.append(im)
             ks.append(self._intrinsics_for(cam.name, obs.intrinsics, h0, w0, cam.height, cam.width))
         state = as_float32(obs.state, "state", InputError).reshape(-1)

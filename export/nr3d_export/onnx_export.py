@@ -591,6 +591,10 @@ def export_checkpoint(
         raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {e}") from e
     if defaults is not None:
         extra["default_intrinsics"] = defaults
+    recipe = loaded.extra.get("recipe")
+    if isinstance(recipe, dict) and isinstance(recipe.get("intrinsics_source"), str):
+        # the service's fallback for clients that send no K depends on it ("dataset": there is none to give)
+        extra["intrinsics_source"] = recipe["intrinsics_source"]
     return export_policy(
         loaded.policy, out, config=config_to_dict(loaded.config), options=options, extra=extra, log=log
     )

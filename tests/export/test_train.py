@@ -685,6 +685,40 @@ def test_a_fov_policy_gives_clients_without_intrinsics_the_pinhole_it_trained_wi
         policy.close()
 
 
+def test_a_policy_trained_on_the_datasets_own_intrinsics_gets_no_made_up_default(tmp_path):
+    """--fov on a dataset that stores its cameras' K is only the implicit-mode prior: the explicit policy
+    trained on the stored K. A client that sends no intrinsics must be refused, not given a square pinhole
+    from that unused field of view (fx = fy where training saw fx != fy)."""
+    from nr3d_export.onnx_export import ExportOptions, export_checkpoint
+
+    from nr3d_serve.errors import InputError
+    from nr3d_serve.runtime import OnnxPolicy
+    from nr3d_serve.spec import Observation, intrinsics_from_fov
+
+    root = write_synthetic_dataset(
+        tmp_path / "ds", episodes=2, frames=10, image_size=(48, 64), cameras=("front",)
+    )
+    ckpt = tmp_path / "k.pt"
+    argv = [str(root), "--out", str(ckpt), "--steps", "2", "--batch-size", "2", "--quiet", "--fov", "70"]
+    assert main([*argv, *SET_ARGS]) == 0
+    assert load_checkpoint(ckpt).extra["recipe"]["intrinsics_source"] == "dataset"
+    res = export_checkpoint(ckpt, options=ExportOptions(random_samples=1), log=lambda *a: None)
+    policy = OnnxPolicy(res.onnx_path, threads=1)
+    try:
+        assert policy.spec.extra["intrinsics_source"] == "dataset"
+        image = np.zeros((48, 64, 3), np.uint8)
+        state = np.zeros(policy.spec.state_dim, np.float32)
+        with pytest.raises(InputError, match="intrinsics for camera 'front' are required"):
+            policy.infer(Observation({"front": image}, state))
+        sent = {"front": intrinsics_from_fov(48, 64, 60.0)}
+        assert (
+            policy.infer(Observation({"front": image}, state, sent)).actions.shape[1]
+            == policy.spec.action_dim
+        )
+    finally:
+        policy.close()
+
+
 def test_training_leaves_denormal_floats_as_it_found_them(dataset, tmp_path):
     """train() flushes denormals for speed; the setting is process-wide, so it is turned off again after."""
     tiny = torch.tensor([1e-38]) / 10  # a float32 denormal unless flushed to zero

@@ -79,7 +79,8 @@ def form(seed: int = 0, state: object = None, intr: object = "default", cams=CAM
 
 
 def expected(seed: int, model: Path) -> np.ndarray:
-    ims = np.stack([cv2.resize(rgb(seed + i), (64, 64), interpolation=cv2.INTER_LINEAR) for i in range(2)])
+    # resized as nr3d-train resizes frames (INTER_AREA both ways), so the service feeds what the policy learnt from
+    ims = np.stack([cv2.resize(rgb(seed + i), (64, 64), interpolation=cv2.INTER_AREA) for i in range(2)])
     k = scale_intrinsics(np.array([K(), K()], np.float32), 64 / 80, 64 / 48)
     return reference_actions(ims, k, (np.linspace(-1, 1, 6) + seed).astype(np.float32), model)
 
@@ -812,3 +813,36 @@ def test_a_client_pointed_at_another_server_says_so_and_bad_timeouts_are_refused
             ConfigError, match=r"timeout=.* is invalid: expected a finite number of seconds > 0"
         ):
             HttpPolicy("http://127.0.0.1:1", timeout=bad)  # type: ignore[arg-type]
+
+
+def test_the_client_timeout_bounds_the_whole_request_not_each_read() -> None:
+    """A server that trickles its reply (one byte every 0.1 s) never lets a single read wait the timeout out:
+    the call must still end at the timeout with a TransportError, so the executor holds and asks again."""
+    import http.server
+
+    from nr3d_serve.errors import TransportError
+    from nr3d_serve.remote import HttpPolicy
+
+    class Trickle(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # the http.server API
+            self.send_response(200)
+            self.send_header("Content-Length", "40")
+            self.end_headers()
+            for _ in range(40):  # 4 s in all
+                self.wfile.write(b" ")
+                self.wfile.flush()
+                time.sleep(0.1)
+
+        def log_message(self, *_: object) -> None:
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Trickle)
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    pol = HttpPolicy(f"http://127.0.0.1:{srv.server_port}", timeout=0.5)
+    try:
+        with pytest.raises(TransportError, match=r"timed out|within the timeout"):
+            _ = pol.spec
+    finally:
+        pol.close()
+        srv.shutdown()

@@ -803,3 +803,17 @@ def test_the_loaded_model_carries_the_warning_for_this_cpu(tmp_path: Path) -> No
     p = OnnxPolicy(build_contract_model(tmp_path / "f32.onnx"), threads=1)
     assert p.warnings == []
     p.close()
+
+
+def test_an_image_smaller_than_the_input_is_enlarged_as_training_resized_its_frames(
+    policy: OnnxPolicy,
+) -> None:
+    """nr3d-train resizes every stored frame with INTER_AREA; the service must feed the graph the same pixels
+    for a client that sends a smaller image (bilinear enlarging differed by up to 106 grey levels on texture)."""
+    spec = policy.spec
+    small = {c.name: rgb(i, c.height // 2, c.width // 2) for i, c in enumerate(spec.cameras)}
+    k = {c.name: intrinsics_from_fov(c.height // 2, c.width // 2, 60) for c in spec.cameras}
+    images, _, _ = policy.prepare(Observation(small, np.zeros(spec.state_dim), k))
+    for i, c in enumerate(spec.cameras):
+        want = cv2.resize(small[c.name], (c.width, c.height), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(images[i], want)
