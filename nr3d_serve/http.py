@@ -406,9 +406,7 @@ def _act_multipart(service: Service, parts: dict[str, bytes]) -> tuple[ActionChu
     spec = policy.spec
     if "state" in parts:
         state = _numbers(_json_part(parts, "state"), "state")
-        if (
-            state.ndim != 1
-        ):  # a nested list is no state vector, however many numbers it holds (as on the wire)
+        if state.ndim != 1:  # a nested list is no state vector, however many numbers (as on the wire)
             raise InputError(
                 f"state must be a flat JSON array of {spec.state_dim} numbers {list(spec.state_names)}, got an"
                 f" array of shape {list(state.shape)}"

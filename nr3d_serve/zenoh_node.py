@@ -206,9 +206,8 @@ class ZenohNode:
 
     def _answer(self, query: zenoh.Query, key: str, payload: bytes) -> None:
         try:
-            if (
-                self._closing.is_set()
-            ):  # queued when close() began: a reply that says so, without the inference
+            if self._closing.is_set():
+                # queued when close() began: a reply that says so, without the inference
                 out = self._error(robot_of(key), "unavailable", "service is shutting down", None, "act")
             else:
                 out = self.process(robot_of(key), payload, "act")
@@ -237,9 +236,8 @@ class ZenohNode:
             )
             return
         size = len(sample.payload)
-        if (
-            size > self.settings.max_body_bytes
-        ):  # dropped before it is copied or kept as a robot's pending frame
+        if size > self.settings.max_body_bytes:
+            # dropped before it is copied or kept as a robot's pending frame
             self._error(
                 robot,
                 "bad_request",
@@ -255,9 +253,8 @@ class ZenohNode:
                     self.metrics.superseded.inc()
                 self._pending[robot] = payload
                 return
-            if (
-                self._queued >= self._max_queued
-            ):  # many robots at once (NR3D_ROBOTS=*): this frame waits for none
+            if self._queued >= self._max_queued:
+                # many robots at once (NR3D_ROBOTS=*): this frame waits for none
                 busy = True
             else:
                 busy = False
