@@ -877,6 +877,7 @@ def longer_section(
     pooled_rates: dict[str, tuple[float, float, list[tuple[int, int, float]]]] = {}
     for t in complete:
         pairs = [(train_seed(longer, t), results2[(t, "fused")], results2[(t, "2d")])]
+        ref_steps = trained_steps(longer, t, "fused") or trained_steps(longer, t, "2d")
         for tree, res in seeded.items():
             if (t, "fused") in res and (t, "2d") in res:
                 seed = train_seed(tree, t)
@@ -884,7 +885,8 @@ def longer_section(
                 lines.append(
                     f"| {t}, training seed {seed} | {steps} | {pair_cells(res, tree, t, ('fused', '2d'))}"
                 )
-                pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
+                if steps == ref_steps:  # a tree trained longer is its own row, never pooled with these
+                    pairs.append((seed, res[(t, "fused")], res[(t, "2d")]))
         if len(pairs) > 1:
             cells, splits = pooled_cells(pairs)
             seeds = ", ".join(str(x[0]) for x in pairs)

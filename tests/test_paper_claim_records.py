@@ -540,3 +540,21 @@ def test_keep_best_exports_and_evaluates_the_lowest_validation_weights_beside_th
         pc.best_lines({records: {k: v for k, v in pc.load_results(records).items() if "best" not in k[1]}})
         == []
     )
+
+
+def test_the_longer_section_pools_only_trees_trained_as_long(pc, tmp_path):
+    """A ``<longer>_seed*`` tree trained for more steps (``_seed0_7200``) is its own row, never pooled with the
+    2400-step seeds: pooling would mix training lengths and count a seed twice."""
+    longer = tmp_path / "claim_long"
+    results = {}
+    for tree, steps, seed, f, b in ((longer, 30, 0, 3, 1), (tmp_path / "claim_long_seed0_90", 90, 0, 4, 0)):
+        rs = {("place_in_bin", "fused"): res([True] * f + [False] * (4 - f)),
+              ("place_in_bin", "2d"): res([True] * b + [False] * (4 - b))}  # fmt: skip
+        for variant in ("fused", "2d"):
+            cfg = pc.variant_config("place_in_bin", pc.VARIANTS[variant], pc.Recipe(steps=steps, seed=seed))
+            pc.write_json(tree / "configs" / f"place_in_bin_{variant}.json", cfg)
+            pc.write_json(tree / "eval" / "place_in_bin" / f"{variant}.json", rs[("place_in_bin", variant)])
+        results[tree] = rs
+    text = "\n".join(pc.longer_section(tmp_path, longer, results[longer], [tmp_path / "claim_long_seed0_90"]))
+    assert "| place_in_bin, training seed 0 | 90 |" in text  # listed, with its own step count
+    assert "**pooled**" not in text  # nothing trained as long to pool with
