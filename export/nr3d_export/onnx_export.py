@@ -69,6 +69,9 @@ class ExportOptions:
     calib: Path | None = None  # LeRobot v3 dataset for int8 calibration
     calib_samples: int = 32
     int8_ops: tuple[str, ...] = INT8_OPS  # operator types --int8 quantises (the others stay fp32)
+    # refuse the int8 model (nothing written) when its largest action error against fp32 on the calibration
+    # frames exceeds this (robot units); None: measured, stored and printed, never refused
+    int8_max_error: float | None = None
     triton: Path | None = None  # model repository root
     triton_name: str | None = None
     triton_max_batch: int = 8
@@ -100,6 +103,13 @@ class ExportOptions:
             raise ConfigError(
                 f"--int8-ops must name one or more of {list(INT8_OPS)} once each, got {list(ops)}"
             )
+        m = self.int8_max_error
+        if m is not None and (
+            isinstance(m, bool) or not isinstance(m, (int, float)) or not m > 0 or m == float("inf")
+        ):
+            raise ConfigError(f"--int8-max-error must be a finite number > 0 (robot units), got {m!r}")
+        if m is not None and not self.int8:
+            raise ConfigError("--int8-max-error bounds the int8 model's error: it needs --int8")
         if not (7 <= self.opset <= 20):
             raise ConfigError(f"opset must be in 7..20 (17 is the tested default), got {self.opset}")
         if not (self.tol > 0):
@@ -510,6 +520,14 @@ def export_policy(
             threads=opts.threads,
             log=log,
         )
+        bound = opts.int8_max_error
+        worst = float(figures["action_error_max"])
+        if bound is not None and not worst <= bound:  # NaN fails too
+            raise ExportError(
+                f"int8 check failed: the int8 model's largest action error against fp32 on the calibration frames"
+                f" is {worst:.4g}, over --int8-max-error {bound:g} (robot units); nothing was written. Try"
+                " --int8-ops Conv, calibrate on more frames, or serve the fp32 model"
+            )
         info["int8"] = figures
         result.int8 = figures
     fp32_spec = dataclasses.replace(spec, extra={**spec.extra, **info})
@@ -701,6 +719,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--calib-samples", type=int, default=32, help="calibration frames (default 32)")
     p.add_argument(
+        "--int8-max-error",
+        type=float,
+        default=None,
+        metavar="UNITS",
+        help="refuse the int8 model (exit 1, nothing written) when its largest action error against fp32 on the"
+        " calibration frames exceeds this, in robot units (default: measured and stored, never refused)",
+    )
+    p.add_argument(
         "--int8-ops",
         default=",".join(INT8_OPS),
         help="comma-separated operator types --int8 quantises, from"
@@ -740,6 +766,7 @@ def main(argv: list[str] | None = None) -> int:
             calib=args.calib,
             calib_samples=args.calib_samples,
             int8_ops=tuple(o.strip() for o in args.int8_ops.split(",") if o.strip()),
+            int8_max_error=args.int8_max_error,
             triton=args.triton,
             triton_name=args.triton_name,
             triton_max_batch=args.max_batch,

@@ -317,6 +317,36 @@ def test_int8_and_dataset_parity(checkpoint: Path, dataset: Path, tmp_path: Path
         assert err.max() <= 0.10 * action_std, err.max()
 
 
+def test_int8_max_error_refuses_an_int8_model_worse_than_the_bound_and_writes_nothing(
+    checkpoint: Path, dataset: Path, tmp_path: Path, capsys
+) -> None:
+    """--int8-max-error: a pipeline that must not ship a broken int8 model gets exit 1 and no files (not the
+    fp32 one either: the export is one unit), with the measured error and the bound in the message."""
+    args = [
+        str(checkpoint),
+        "--int8",
+        "--calib",
+        str(dataset),
+        "--calib-samples",
+        "8",
+        "--random-samples",
+        "1",
+    ]
+    assert main([*args, "--int8-max-error", "1e-9"]) == 1
+    err = capsys.readouterr().err
+    assert "int8 check failed" in err and "over --int8-max-error 1e-09" in err, err
+    assert not (tmp_path / "c.onnx").exists() and not (tmp_path / "c.int8.onnx").exists()
+    assert main([*args, "--int8-max-error", "1000"]) == 0  # within the bound: both written
+    assert (tmp_path / "c.onnx").is_file() and (tmp_path / "c.int8.onnx").is_file()
+    for bad, msg in (
+        (["--int8-max-error", "nan"], "finite number > 0"),
+        (["--int8-max-error", "0"], "finite number > 0"),
+    ):
+        assert main([*args, *bad]) == 2 and msg in capsys.readouterr().err
+    assert main([str(checkpoint), "--int8-max-error", "0.1"]) == 2
+    assert "needs --int8" in capsys.readouterr().err
+
+
 def test_int8_of_a_diffusion_policy_is_a_valid_graph_that_runs(dataset: Path, tmp_path: Path, capsys) -> None:
     """The Loop body reads the encoder's output from the main graph; the quantiser's node order must still put
     that producer before the Loop (it did not: onnx.checker refused the int8 file, and the export exited 2)."""
