@@ -238,9 +238,8 @@ class HttpPolicy:
     ) -> tuple[int, bytes]:
         if self.token:
             headers = dict(headers, Authorization=f"Bearer {self.token}")
-        deadline = (
-            time.monotonic() + self.timeout
-        )  # for the whole request: a reply trickled in must not outlast it
+        # for the whole request: a reply trickled in byte by byte must not outlast it
+        deadline = time.monotonic() + self.timeout
         for attempt in (0, 1):  # a kept-alive connection the server closed: retry once on a fresh one
             conn = self._conn()
             try:

@@ -126,14 +126,11 @@ class ExecutorStats:
     request_errors: int = 0
     last_error: str = ""
     clock_steps: int = 0  # wall-clock jumps (e.g. NTP setting the clock) that re-anchored the tick grid
-    # the last STATS_WINDOW samples of each (a run of days must not grow without bound)
+    # the last STATS_WINDOW samples of each (a run of days must not grow without bound): how late each tick
+    # woke, how long its work took (on_tick included), and frame capture -> chunk merged
     late_ms: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
-    work_ms: deque[float] = field(
-        default_factory=lambda: deque(maxlen=STATS_WINDOW)
-    )  # a tick's work, on_tick too
-    latency_ms: deque[float] = field(
-        default_factory=lambda: deque(maxlen=STATS_WINDOW)
-    )  # capture -> chunk merged
+    work_ms: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
 
     def summary(self) -> dict[str, float | int | str]:
         late = np.asarray(self.late_ms or [0.0])
