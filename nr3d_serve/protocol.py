@@ -349,14 +349,18 @@ def _timing(t: Any) -> dict[str, float]:
     if t is None:
         return {}
     if not isinstance(t, dict):
-        raise ProtocolError(f"actions 'timing_ms' must be an object of stage -> milliseconds, got {t!r}")
+        raise ProtocolError(
+            f"actions 'timing_ms' must be an object of stage -> milliseconds, got {repr(t)[:120]}"
+        )
     bad = {
         k: v
         for k, v in t.items()
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
     }
     if bad:
-        raise ProtocolError(f"actions 'timing_ms' values must be finite numbers (milliseconds), got {bad!r}")
+        raise ProtocolError(
+            f"actions 'timing_ms' values must be finite numbers (milliseconds), got {repr(bad)[:120]}"
+        )
     return {str(k): float(v) for k, v in t.items()}
 
 

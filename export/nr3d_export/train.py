@@ -340,7 +340,6 @@ def _flush_denormals_while_training(fn: Callable[..., Any]) -> Callable[..., Any
     return wrapper
 
 
-@_flush_denormals_while_training
 def check_out_path(out: Path, keep_best: bool = False) -> None:
     """ConfigError, before the dataset is decoded, when the checkpoint (or the loss plot or best weights beside
     it) could not be written: an hour of training must not end in a failed first save."""
@@ -357,6 +356,7 @@ def check_out_path(out: Path, keep_best: bool = False) -> None:
         )
 
 
+@_flush_denormals_while_training
 def train(
     dataset: str | os.PathLike[str],
     cfg: Nr3dConfig | None,

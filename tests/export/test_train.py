@@ -720,11 +720,22 @@ def test_a_policy_trained_on_the_datasets_own_intrinsics_gets_no_made_up_default
 
 
 def test_training_leaves_denormal_floats_as_it_found_them(dataset, tmp_path):
-    """train() flushes denormals for speed; the setting is process-wide, so it is turned off again after."""
+    """train() flushes denormals for speed while it runs; the setting is process-wide, so it is turned off
+    again after."""
     tiny = torch.tensor([1e-38]) / 10  # a float32 denormal unless flushed to zero
     assert tiny.item() != 0.0
     argv = [str(dataset), "--out", str(tmp_path / "d.pt"), "--steps", "1", "--batch-size", "2", "--quiet"]
     assert main([*argv, *SET_ARGS]) == 0
+    assert (torch.tensor([1e-38]) / 10).item() != 0.0
+    seen: list[float] = []  # what a denormal is while the run logs its progress
+    train(
+        dataset,
+        _small_cfg(steps=1, batch_size=2),
+        tmp_path / "e.pt",
+        progress=False,
+        log=lambda _msg: seen.append((torch.tensor([1e-38]) / 10).item()),
+    )
+    assert seen and all(v == 0.0 for v in seen), seen
     assert (torch.tensor([1e-38]) / 10).item() != 0.0
 
 
