@@ -118,10 +118,9 @@ class ZenohNode:
         """A frame message's bytes -> the encoded actions or error message. Never raises."""
         m, seq = self.metrics, None
         try:
-            if len(payload) > self.settings.max_body_bytes:
-                raise ProtocolError(
-                    f"message of {len(payload)} bytes exceeds the limit of {self.settings.max_body_bytes}"
-                )
+            too_large = self._too_large(len(payload))
+            if too_large:
+                raise ProtocolError(too_large)
             if not usable_robot(robot):
                 raise ProtocolError(
                     f"key robot id {robot!r} is not one robot (letters, digits, '_', '-', '.'; no wildcards)"
@@ -159,6 +158,11 @@ class ZenohNode:
         return encode_error(ErrorMessage(code, message, seq, robot))
 
     # -- queryable: request/reply
+    def _too_large(self, size: int) -> str:
+        """Why a message of ``size`` bytes is refused unread, or "" when it is within NR3D_MAX_BODY_BYTES."""
+        limit = self.settings.max_body_bytes
+        return f"message of {size} bytes exceeds the limit of {limit}" if size > limit else ""
+
     def _take_slot(self) -> bool:
         with self._lock:
             if self._queued >= self._max_queued:
@@ -174,15 +178,9 @@ class ZenohNode:
         self.metrics.zenoh_messages.labels("act").inc()
         key = str(query.key_expr)
         size = len(query.payload) if query.payload is not None else 0
-        refusal = None
-        if size > self.settings.max_body_bytes:  # answered before the payload is copied or queued
-            refusal = self._error(
-                robot_of(key),
-                "bad_request",
-                f"message of {size} bytes exceeds the limit of {self.settings.max_body_bytes}",
-                None,
-                "act",
-            )
+        refusal, too_large = None, self._too_large(size)
+        if too_large:  # answered before the payload is copied or queued
+            refusal = self._error(robot_of(key), "bad_request", too_large, None, "act")
         elif not self._take_slot():
             refusal = self._error(
                 robot_of(key),
@@ -235,16 +233,9 @@ class ZenohNode:
                 robot, "bad_request", f"frame on {str(sample.key_expr)!r}: not one robot's key", None, "frame"
             )
             return
-        size = len(sample.payload)
-        if size > self.settings.max_body_bytes:
-            # dropped before it is copied or kept as a robot's pending frame
-            self._error(
-                robot,
-                "bad_request",
-                f"message of {size} bytes exceeds the limit of {self.settings.max_body_bytes}",
-                None,
-                "frame",
-            )
+        too_large = self._too_large(len(sample.payload))
+        if too_large:  # dropped before it is copied or kept as a robot's pending frame
+            self._error(robot, "bad_request", too_large, None, "frame")
             return
         payload = sample.payload.to_bytes()
         with self._lock:

@@ -225,6 +225,12 @@ class ChunkExecutor:
         assert self._t0_ns is not None
         return math.ceil((stamp_ns - self._t0_ns) / self.config.period_ns - 1e-9)
 
+    def _anchor(self, tick: int, wall_ns: int) -> None:
+        """Put tick ``tick`` at wall time ``wall_ns`` and drop the plan, whose instants were for the old grid
+        (call with the lock held)."""
+        self._t0_ns = wall_ns - tick * self.config.period_ns
+        self._plan.clear()
+
     def _tick_time(self, k: int) -> int:
         assert self._t0_ns is not None
         return self._t0_ns + k * self.config.period_ns
@@ -447,8 +453,7 @@ class ChunkExecutor:
             # anchor the tick grid to now; a plan made before a pause would be misaligned, so drop it
             base_tick = self._tick
             if self._t0_ns is None or abs(self._tick_time(base_tick) - wall0) > period:
-                self._t0_ns = wall0 - base_tick * period
-                self._plan.clear()
+                self._anchor(base_tick, wall0)
             wall_base = self._tick_time(base_tick)
         deadline = start
         end = None if duration_s is None else start + round(duration_s * 1e9)
@@ -517,8 +522,7 @@ class ChunkExecutor:
                 self.stats.clock_steps += 1
                 with self._lock:
                     base_tick, wall_base = self._tick, actual - late
-                    self._t0_ns = wall_base - base_tick * period
-                    self._plan.clear()
+                    self._anchor(base_tick, wall_base)
                 wall = actual
             self.step(now_ns=wall, late_ms=late / 1e6)
             self.stats.work_ms.append((time.monotonic_ns() - now_mono) / 1e6)

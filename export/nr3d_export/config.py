@@ -64,13 +64,7 @@ def _check_float(
 def _check_path(section: str, name: str, value: Any, what: str) -> None:
     """None or a non-empty path string (an empty one would silently mean "no weights")."""
     if value is not None and not (isinstance(value, str) and value):
-        hint = (
-            "; if it came from --set, a comma there splits a value into a list: quote the path as a JSON"
-            f" string, --set '{name}=\"/a,b.pt\"'"
-            if isinstance(value, tuple) and all(isinstance(v, str) for v in value)
-            else ""
-        )
-        _fail(section, name, value, f"null or a non-empty path string ({what}){hint}")
+        _fail(section, name, value, f"null or a non-empty path string ({what})")
 
 
 def _check_names(section: str, name: str, value: Any, allow_empty: bool) -> None:
